@@ -1,0 +1,50 @@
+"""The one command-line front: ``tactile-studio <command> ...``.
+
+Each command lives in ``tactile_studio/commands/<name>.py`` and exposes
+``register(subparsers)``, which adds its parser and sets ``func``. The CLI only parses
+and reports; the work is done by the same job functions the studio calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from tactile_studio import __version__
+from tactile_studio.errors import TactileStudioError
+
+COMMANDS = ("snapshot", "bench_sim")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tactile-studio",
+        description="Touch-based control with deep predictive models (deep tactile MPC).",
+    )
+    parser.add_argument("--version", action="version", version=f"tactile-studio {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"tactile_studio.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        print("\nThe browser studio is not built yet; try `tactile-studio snapshot --rig sim:ball --out ball.png`.")
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except TactileStudioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

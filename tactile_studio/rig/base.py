@@ -1,0 +1,211 @@
+"""The hardware boundary: what a stage, a tactile sensor and a rig are.
+
+Everything is in millimetres, seconds and newtons. Machine coordinates: +z moves the
+sensor up, away from the object. Images are RGB ``uint8 (H, W, 3)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from tactile_studio.errors import ConfigError, StageLimitError
+
+AXES = ("x", "y", "z")
+MODEL_SIZE = (48, 64)  # (H, W) of the image the predictive model sees, as in the paper.
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The travel box of a stage, in machine coordinates (mm)."""
+
+    x_mm: tuple[float, float]
+    y_mm: tuple[float, float]
+    z_mm: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        for axis in AXES:
+            name = f"{axis}_mm"
+            pair = getattr(self, name)
+            try:
+                lo, hi = (float(v) for v in pair)
+            except (TypeError, ValueError):
+                raise ConfigError(f"Limits.{name} must be two numbers (min, max), got {pair!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ConfigError(f"Limits.{name} must be finite, got {pair!r}")
+            if lo >= hi:
+                raise ConfigError(f"Limits.{name} is inverted or empty: min {lo} must be below max {hi}")
+            object.__setattr__(self, name, (lo, hi))
+
+    @property
+    def lower(self) -> np.ndarray:
+        """(3,) lower corner, mm."""
+        return np.array([self.x_mm[0], self.y_mm[0], self.z_mm[0]])
+
+    @property
+    def upper(self) -> np.ndarray:
+        """(3,) upper corner, mm."""
+        return np.array([self.x_mm[1], self.y_mm[1], self.z_mm[1]])
+
+    def contains(self, point_mm) -> bool:
+        """Whether a point lies inside the box (bounds included)."""
+        p = np.asarray(point_mm, dtype=float)
+        return bool(np.all(np.isfinite(p)) and np.all(p >= self.lower) and np.all(p <= self.upper))
+
+    def clip(self, point_mm) -> np.ndarray:
+        """The nearest point inside the box."""
+        return np.clip(np.asarray(point_mm, dtype=float), self.lower, self.upper)
+
+    def check(self, target_mm) -> np.ndarray:
+        """Return ``target_mm`` as a (3,) array, or raise StageLimitError saying which axis is out."""
+        target = finite_vector(target_mm, "target")
+        for i, axis in enumerate(AXES):
+            lo, hi = getattr(self, f"{axis}_mm")
+            if not lo <= target[i] <= hi:
+                raise StageLimitError(
+                    f"target {axis}={target[i]:.3f} mm is outside the travel limits "
+                    f"[{lo:.3f}, {hi:.3f}] mm; nothing moved"
+                )
+        return target
+
+    def target_for(self, position_mm, delta_mm) -> np.ndarray:
+        """The checked target of a relative move from ``position_mm`` by ``delta_mm``."""
+        delta = finite_vector(delta_mm, "move")
+        return self.check(np.asarray(position_mm, dtype=float) + delta)
+
+
+def finite_vector(values, what: str) -> np.ndarray:
+    """Three finite numbers as a float array, or StageLimitError naming the bad component."""
+    try:
+        vec = np.asarray(values, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise StageLimitError(f"{what} must be three numbers (x, y, z) in mm, got {values!r}") from None
+    for i, axis in enumerate(AXES):
+        if not math.isfinite(vec[i]):
+            raise StageLimitError(f"{what} {axis} is {vec[i]}: moves must be finite numbers in mm; nothing moved")
+    return vec
+
+
+@runtime_checkable
+class Stage(Protocol):
+    """A 3-axis positioning stage carrying the tactile sensor face-down."""
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        """(3,) current position in machine coordinates, mm."""
+        ...
+
+    @property
+    def limits(self) -> Limits:
+        """The configured travel box; no target outside it is ever commanded."""
+        ...
+
+    @property
+    def state(self) -> str:
+        """One of ``idle``, ``moving``, ``locked`` (after a stop or alarm) or ``fault``."""
+        ...
+
+    def move_by(self, dx: float, dy: float, dz: float) -> None:
+        """Move relative to the current position and block until the motion is done."""
+        ...
+
+    def move_to(self, x: float, y: float, z: float) -> None:
+        """Move to an absolute position and block until the motion is done."""
+        ...
+
+    def stop(self) -> None:
+        """Emergency stop: halt now, and refuse moves until :meth:`unlock`."""
+        ...
+
+    def unlock(self) -> None:
+        """Clear a stop or alarm so that moves are accepted again."""
+        ...
+
+    def home(self) -> None:
+        """Run the machine's homing cycle, where it has one."""
+        ...
+
+    def close(self) -> None:
+        """Release the device."""
+        ...
+
+
+@runtime_checkable
+class TactileSensor(Protocol):
+    """A GelSight-style sensor: a camera looking at an elastomer gel."""
+
+    @property
+    def native_size(self) -> tuple[int, int]:
+        """(H, W) of :meth:`read`'s frames."""
+        ...
+
+    def read(self) -> np.ndarray:
+        """The newest frame, RGB ``uint8 (H, W, 3)`` at the native size."""
+        ...
+
+    def background(self) -> np.ndarray:
+        """A no-contact frame, RGB ``uint8 (H, W, 3)`` at the native size."""
+        ...
+
+    def close(self) -> None:
+        """Release the device."""
+        ...
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """What a simulated rig knows and a real one does not. For evaluation only.
+
+    Controllers never read this; it scores them.
+    """
+
+    object_pos_mm: np.ndarray  # (3,) object frame origin in world coordinates
+    object_quat: np.ndarray  # (4,) w, x, y, z
+    force_n: float  # total normal force on the gel (the simulated load cell)
+    contact_area_mm2: float  # area of the gel that is indented
+    contact_centroid_mm: np.ndarray | None  # (2,) pressure centroid on the gel, sensor frame
+    max_indent_mm: float
+    die_top_face: int | None = None  # numeral (1-20) on top, die task only
+    stick_deflection_deg: np.ndarray | None = None  # (2,) about x and y, stick task only
+    extra: dict = field(default_factory=dict)
+
+
+class Rig:
+    """A stage and a sensor, opened together and closed together.
+
+    Use :func:`tactile_studio.rig.open_rig` to make one.
+    """
+
+    def __init__(self, stage: Stage, sensor: TactileSensor, *, spec: str, task: str | None = None):
+        self.stage = stage
+        self.sensor = sensor
+        self.spec = spec
+        self.task = task  # "ball", "stick", "die" where known
+
+    @property
+    def is_simulated(self) -> bool:
+        return False
+
+    def ground_truth(self) -> GroundTruth | None:
+        """Simulator ground truth; ``None`` on real hardware."""
+        return None
+
+    def reset(self, seed: int | np.random.Generator | None = None) -> None:
+        """Bring the task back to its start state (the simulator's reset; hardware: a later hook)."""
+        raise NotImplementedError(f"rig {self.spec!r} has no automatic reset")
+
+    def close(self) -> None:
+        self.stage.close()
+        self.sensor.close()
+
+    def __enter__(self) -> Rig:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Rig({self.spec!r})"
