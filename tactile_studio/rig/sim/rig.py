@@ -1,0 +1,230 @@
+"""The simulated rig: a MuJoCo stage and a GelSight optical model over the same world."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from tactile_studio.errors import StageAlarmError
+from tactile_studio.rig.base import GroundTruth, Limits, Rig
+from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
+from tactile_studio.rig.sim.tasks import PixelGrid, make_task
+from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
+
+CONTACT_EPS_MM = 0.01  # indentation below this is not contact (well under the image noise)
+
+
+def pixel_grid(config: OpticsConfig) -> PixelGrid:
+    """Sensor-frame pixel centres (mm): columns grow with +x, rows with -y, origin at the centre."""
+    h, w, s = config.height_px, config.width_px, config.mm_per_px
+    return PixelGrid(x_mm=(np.arange(w) + 0.5 - w / 2) * s, y_mm=(h / 2 - np.arange(h) - 0.5) * s)
+
+
+class SimStage:
+    """The simulated CNC stage. Blocking moves; :meth:`stop` halts a move from any thread."""
+
+    def __init__(self, world: SimWorld, limits: Limits):
+        self._world = world
+        self._limits = limits
+        self._stop = threading.Event()
+        self._state = "idle"
+        self._target_mm = world.carriage_mm()
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        with self._world.lock:
+            return self._world.carriage_mm()
+
+    @property
+    def limits(self) -> Limits:
+        return self._limits
+
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def move_by(self, dx: float, dy: float, dz: float) -> None:
+        """Relative move from the last commanded position; refused whole if it would leave the limits."""
+        self._move(self._limits.target_for(self._target_mm, (dx, dy, dz)))
+
+    def move_to(self, x: float, y: float, z: float) -> None:
+        self._move(self._limits.check((x, y, z)))
+
+    def _move(self, target_mm: np.ndarray) -> None:
+        if self._state == "locked":
+            raise StageAlarmError("the stage is stopped; call unlock() before moving it again")
+        self._state = "moving"
+        self._target_mm = target_mm
+        completed = self._world.move(target_mm, stop=self._stop)
+        if not completed:
+            self._target_mm = self.position_mm
+            self._state = "locked"
+            raise StageAlarmError("the move was stopped; call unlock() before moving again")
+        self._state = "idle"
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._state = "locked"
+
+    def unlock(self) -> None:
+        self._stop.clear()
+        self._target_mm = self.position_mm
+        self._state = "idle"
+
+    def home(self) -> None:
+        """Lift to the top of the travel, then go above the object's start position."""
+        top = self._limits.z_mm[1]
+        here = self._target_mm
+        self.move_to(here[0], here[1], top)
+        start = self._world.task.start_mm
+        self.move_to(start[0], start[1], top)
+
+    def reset_to(self, position_mm) -> None:
+        """Place the carriage without motion (rig resets only)."""
+        self._world.teleport_carriage(position_mm)
+        self._target_mm = np.asarray(position_mm, dtype=float)
+
+    def close(self) -> None:
+        self.stop()
+
+    def __enter__(self) -> SimStage:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SimSensor:
+    """The simulated GelSight: renders the world's gel indentation through the optics."""
+
+    def __init__(self, world: SimWorld, optics: GelOptics):
+        self._world = world
+        self._optics = optics
+        self._grid = pixel_grid(optics.config)
+        self._render_lock = threading.Lock()  # the noise generator is not thread-safe
+
+    @property
+    def native_size(self) -> tuple[int, int]:
+        return self._grid.shape
+
+    @property
+    def grid(self) -> PixelGrid:
+        return self._grid
+
+    @property
+    def optics(self) -> GelOptics:
+        return self._optics
+
+    def indentation_mm(self) -> np.ndarray:
+        """(H, W) float32 true indentation of the gel, mm (ground truth)."""
+        qpos, carriage = self._world.snapshot()
+        return self._world.task.indentation_mm(qpos, carriage, self._grid)
+
+    def read(self) -> np.ndarray:
+        indent = self.indentation_mm()
+        with self._render_lock:
+            return self._optics.render(indent)
+
+    def background(self) -> np.ndarray:
+        return self._optics.background()
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> SimSensor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SimRig(Rig):
+    """A rig whose stage and sensor share one simulated world, with ground truth."""
+
+    def __init__(self, world: SimWorld, stage: SimStage, sensor: SimSensor, *, seed):
+        super().__init__(stage, sensor, spec=f"sim:{world.task.name}", task=world.task.name)
+        self.world = world
+        self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+    @property
+    def is_simulated(self) -> bool:
+        return True
+
+    def reset(self, seed: int | np.random.Generator | None = None) -> None:
+        """Lift the sensor, put it at the task's start pose and reset the object.
+
+        Args:
+            seed: a seed or generator for this reset; by default the rig's own generator,
+                so a sequence of resets is reproducible from the rig's seed.
+        """
+        rng = self._rng if seed is None else np.random.default_rng(seed)
+        stage: SimStage = self.stage  # type: ignore[assignment]
+        stage.unlock()
+        here = stage.position_mm
+        lift_z = max(here[2], self.world.task.start_mm[2])
+        if lift_z > here[2] + 1e-6:
+            stage.move_to(here[0], here[1], lift_z)
+        stage.reset_to(self.world.task.start_mm)
+        self.world.task.reset(self.world, rng)
+
+    def press(self, depth_mm: float, *, step_mm: float = 0.1, contact_n: float = 0.05) -> None:
+        """Lower the sensor until the load cell feels contact, then press ``depth_mm`` deeper.
+
+        Stops at the bottom of the travel if nothing is touched.
+        """
+        stage: SimStage = self.stage  # type: ignore[assignment]
+        while self.world.force_n() < contact_n:
+            here = stage.position_mm
+            if here[2] - step_mm < stage.limits.z_mm[0]:
+                return
+            stage.move_by(0.0, 0.0, -step_mm)
+        z_target = max(stage.limits.z_mm[0], stage.position_mm[2] - depth_mm)
+        here = stage.position_mm
+        stage.move_to(here[0], here[1], z_target)
+
+    def ground_truth(self) -> GroundTruth:
+        qpos, carriage = self.world.snapshot()
+        task = self.world.task
+        sensor: SimSensor = self.sensor  # type: ignore[assignment]
+        grid = sensor.grid
+        indent = task.indentation_mm(qpos, carriage, grid)
+        mask = indent > CONTACT_EPS_MM
+        centroid = None
+        if mask.any():
+            weight = np.where(mask, indent, 0.0)
+            total = weight.sum()
+            centroid = np.array([(weight.sum(axis=0) * grid.x_mm).sum() / total,
+                                 (weight.sum(axis=1) * grid.y_mm).sum() / total])
+        pos, quat = task.object_pose(qpos)
+        extra = task.truth_extra(qpos)
+        with self.world.lock:
+            force = self.world.force_n()
+        return GroundTruth(
+            object_pos_mm=pos,
+            object_quat=quat,
+            force_n=force,
+            contact_area_mm2=float(mask.sum()) * grid.mm_per_px**2,
+            contact_centroid_mm=centroid,
+            max_indent_mm=float(indent.max()),
+            die_top_face=extra.pop("die_top_face", None),
+            stick_deflection_deg=extra.pop("stick_deflection_deg", None),
+            extra=extra,
+        )
+
+
+def open_sim_rig(
+    task: str,
+    *,
+    seed: int | np.random.Generator | None = 0,
+    optics: OpticsConfig | None = None,
+    physics: PhysicsConfig | None = None,
+) -> SimRig:
+    """Build the simulated rig of a task, reset to its start state."""
+    sim_task = make_task(task)
+    world = SimWorld(sim_task, physics)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    gel = GelOptics(optics, seed=rng.integers(2**32))
+    rig = SimRig(world, SimStage(world, sim_task.limits), SimSensor(world, gel), seed=rng)
+    rig.reset()
+    return rig

@@ -1,0 +1,193 @@
+"""The MuJoCo world of the simulated rig: a position-driven CNC carriage with a gel pad.
+
+The carriage rides on x/y/z slide joints driven by stiff position actuators, so a moving
+sensor drags what it touches through friction (a mocap body would have no velocity, and
+nothing would roll). The gel is a pad on a z slide joint with a spring: its compression
+is the gel's indentation and its spring force the load cell reading. The pad bottoms out
+at ``gel_travel_mm`` like a gel on its acrylic backing.
+
+World frame: metres inside MuJoCo, millimetres at every interface. The table surface is
+z = 0; the carriage origin is the centre of the *undeformed* gel surface, so the stage
+position (x, y, z) is where that surface is.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from tactile_studio.errors import ConfigError
+from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, SimTask
+
+MM = 1e-3  # metres per millimetre
+
+
+@dataclass
+class PhysicsConfig:
+    """Physics and motion settings of the simulated stage and gel."""
+
+    timestep_s: float = 0.002  # stable with the stiff carriage servo and the 1.4 g ball
+    feed_mm_min: float = 1200.0  # a 6 mm step takes ~0.45 s: the paper's bench ran at 1.5 Hz
+    settle_s: float = 0.04  # after each move, let the scene come to rest
+    gel_stiffness_n_per_mm: float = 3.3  # 0.3 mm -> 1 N, 1.5 mm -> 5 N
+    gel_damping_ratio: float = 0.7
+    pad_mass_kg: float = 0.05  # the gel and its backing; lighter pads ring against contacts
+    gel_travel_mm: float = 3.0  # the gel bottoms out on its backing here
+    gel_friction: float = 1.0  # silicone gel grips
+    pad_half_mm: float = 20.0  # the 40 mm sensor face
+    carriage_mass_kg: float = 2.0
+    carriage_kp_n_per_m: float = 2e5  # a CNC does not yield: 5 N shifts it by 0.025 mm
+    realtime: bool = False  # sleep so that simulated motion takes wall-clock time (the studio)
+
+    def __post_init__(self) -> None:
+        for name in ("timestep_s", "feed_mm_min", "gel_stiffness_n_per_mm", "gel_travel_mm",
+                     "gel_friction", "pad_half_mm", "pad_mass_kg", "carriage_mass_kg", "carriage_kp_n_per_m"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"PhysicsConfig.{name} must be a positive number, got {value!r}")
+        if self.settle_s < 0:
+            raise ConfigError(f"PhysicsConfig.settle_s must be >= 0, got {self.settle_s!r}")
+
+
+def _world_xml(task: SimTask, cfg: PhysicsConfig) -> str:
+    pad_mass = cfg.pad_mass_kg
+    k = cfg.gel_stiffness_n_per_mm * 1000.0
+    damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
+    kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
+    half = cfg.pad_half_mm * MM
+    return f"""
+<mujoco model="tactile-rig-{task.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep_s}" integrator="implicitfast" cone="elliptic" impratio="10"
+          {task.option_xml}/>
+  <asset>{task.assets_xml()}</asset>
+  <worldbody>
+    <geom name="table" type="plane" size="0.1 0.1 0.01" pos="0 0 0" friction="{task.table_friction} 0.005 0.0001"
+          {STIFF_CONTACT} contype="1" conaffinity="1"/>
+    {task.bodies_xml()}
+    <body name="carriage" pos="0 0 0" gravcomp="1">
+      <joint name="stage_x" type="slide" axis="1 0 0"/>
+      <joint name="stage_y" type="slide" axis="0 1 0"/>
+      <joint name="stage_z" type="slide" axis="0 0 1"/>
+      <inertial pos="0 0 0.02" mass="{cfg.carriage_mass_kg}" diaginertia="0.001 0.001 0.001"/>
+      <body name="pad" pos="0 0 0" gravcomp="1">
+        <joint name="gel" type="slide" axis="0 0 1" stiffness="{k}" damping="{damping}"
+               range="-0.0002 {cfg.gel_travel_mm * MM}"/>
+        <geom name="pad" type="box" size="{half} {half} 0.002" pos="0 0 0.002" mass="{pad_mass}"
+              friction="{cfg.gel_friction} 0.005 0.0001" contype="2" conaffinity="2"
+              {STIFF_CONTACT}/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="servo_x" joint="stage_x" kp="{cfg.carriage_kp_n_per_m}" kv="{kv}"/>
+    <position name="servo_y" joint="stage_y" kp="{cfg.carriage_kp_n_per_m}" kv="{kv}"/>
+    <position name="servo_z" joint="stage_z" kp="{cfg.carriage_kp_n_per_m}" kv="{kv}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk-like profile: zero velocity at both ends of a move."""
+    return s * s * (3.0 - 2.0 * s)
+
+
+class SimWorld:
+    """MuJoCo model and data of one task, stepped under a lock.
+
+    Moves run in the caller's thread; readers (the sensor) take :meth:`snapshot` under the
+    same lock, so a live view and a running job can share the world.
+    """
+
+    def __init__(self, task: SimTask, config: PhysicsConfig | None = None):
+        self.task = task
+        self.config = config or PhysicsConfig()
+        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config))
+        self.data = mujoco.MjData(self.model)
+        self.lock = threading.RLock()
+        jnt = self.model.joint
+        self._stage_qadr = np.array([jnt(f"stage_{a}").qposadr[0] for a in "xyz"])
+        self._stage_vadr = np.array([jnt(f"stage_{a}").dofadr[0] for a in "xyz"])
+        self._gel_qadr = jnt("gel").qposadr[0]
+        self._gel_vadr = jnt("gel").dofadr[0]
+        self._gel_k = self.config.gel_stiffness_n_per_mm * 1000.0
+        self.sim_time_s = 0.0
+        task.bind(self.model, self.data)
+        self.teleport_carriage(task.start_mm)  # never start with the gel inside the object
+
+    # -- state ------------------------------------------------------------------------
+    def carriage_mm(self) -> np.ndarray:
+        """(3,) where the undeformed gel surface is, mm."""
+        return self.data.qpos[self._stage_qadr] / MM
+
+    def gel_compression_mm(self) -> float:
+        """How far the gel is pushed in at its deepest point, mm (0 without contact)."""
+        return max(0.0, float(self.data.qpos[self._gel_qadr]) / MM)
+
+    def force_n(self) -> float:
+        """Total normal force on the gel (the simulated load cell), N."""
+        return max(0.0, float(self.data.qpos[self._gel_qadr]) * self._gel_k)
+
+    # -- motion -----------------------------------------------------------------------
+    def teleport_carriage(self, position_mm) -> None:
+        """Place the carriage without simulating the motion (resets only: lift first)."""
+        with self.lock:
+            pos = np.asarray(position_mm, dtype=float) * MM
+            self.data.qpos[self._stage_qadr] = pos
+            self.data.qvel[self._stage_vadr] = 0.0
+            self.data.ctrl[:3] = pos
+            self.data.qpos[self._gel_qadr] = 0.0
+            self.data.qvel[self._gel_vadr] = 0.0
+            mujoco.mj_forward(self.model, self.data)
+
+    def move(self, target_mm, stop: threading.Event | None = None) -> bool:
+        """Drive the carriage to ``target_mm`` along a straight line, then settle.
+
+        Returns False when ``stop`` was set during the motion (the carriage then holds
+        where it is), True when the move completed.
+        """
+        cfg = self.config
+        start = self.data.ctrl[:3].copy()
+        target = np.asarray(target_mm, dtype=float) * MM
+        distance_mm = float(np.linalg.norm(target - start)) / MM
+        speed_mm_s = cfg.feed_mm_min / 60.0
+        duration_s = max(0.02, 1.5 * distance_mm / speed_mm_s) if distance_mm > 1e-9 else 0.0
+        n_move = int(math.ceil(duration_s / cfg.timestep_s))
+        profile = _smoothstep(np.arange(1, n_move + 1) / n_move) if n_move else np.zeros(0)
+        n_settle = int(math.ceil(cfg.settle_s / cfg.timestep_s))
+        wall_start = time.perf_counter()
+        chunk = 10  # steps between lock releases, so readers are not starved
+        for i0 in range(0, n_move + n_settle, chunk):
+            if stop is not None and stop.is_set():
+                with self.lock:
+                    self.data.ctrl[:3] = self.data.qpos[self._stage_qadr]
+                return False
+            with self.lock:
+                for i in range(i0, min(i0 + chunk, n_move + n_settle)):
+                    if i < n_move:
+                        self.data.ctrl[:3] = start + (target - start) * profile[i]
+                    mujoco.mj_step(self.model, self.data)
+                self.sim_time_s += (min(i0 + chunk, n_move + n_settle) - i0) * cfg.timestep_s
+            if cfg.realtime:
+                ahead_s = (i0 + chunk) * cfg.timestep_s - (time.perf_counter() - wall_start)
+                if ahead_s > 0:
+                    time.sleep(ahead_s)
+        return True
+
+    def settle(self, seconds: float) -> None:
+        """Step the physics with the carriage holding still."""
+        with self.lock:
+            for _ in range(int(math.ceil(seconds / self.config.timestep_s))):
+                mujoco.mj_step(self.model, self.data)
+            self.sim_time_s += seconds
+
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        """A consistent (qpos, carriage_mm) copy for rendering outside the lock."""
+        with self.lock:
+            return self.data.qpos.copy(), self.carriage_mm()
