@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a relative move in mm after pressing; repeat for several (e.g. --move 2,0,0)")
     p.add_argument("--model", action="store_true", help="write the 48x64 model image instead of the native frame")
     p.add_argument("--seed", type=int, default=0, help="seed of the rig's reset and noise (default 0)")
+    p.add_argument("--background", type=Path, metavar="PNG",
+                   help="simulated rigs: shade over this real no-contact frame instead of the built-in one")
     p.set_defaults(func=run)
 
 
@@ -47,7 +49,18 @@ def run(args: argparse.Namespace) -> int:
     moves = [parse_move(m) for m in args.move]
     if args.out.suffix.lower() != ".png":
         raise ConfigError(f"--out must be a .png file, got {str(args.out)!r}")
-    with open_rig(args.rig, seed=args.seed) as rig:
+    if args.background is not None:
+        from tactile_studio.rig.factory import SIM_SPECS
+        from tactile_studio.rig.sim.optics import OpticsConfig
+        from tactile_studio.rig.sim.rig import open_sim_rig
+
+        if args.rig not in SIM_SPECS:
+            raise ConfigError(f"--background applies to simulated rigs ({', '.join(SIM_SPECS)}), not {args.rig!r}")
+        rig_cm = open_sim_rig(args.rig.split(":", 1)[1], seed=args.seed,
+                              optics=OpticsConfig(background_path=str(args.background)))
+    else:
+        rig_cm = open_rig(args.rig, seed=args.seed)
+    with rig_cm as rig:
         if not rig.is_simulated:
             raise ConfigError("snapshot presses into the object using the simulator's load cell; "
                               "use a sim:* rig (hardware snapshots come with the studio)")

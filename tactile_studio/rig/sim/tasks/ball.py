@@ -21,7 +21,7 @@ class BallTask(SimTask):
     density_kg_m3 = 7800.0  # steel: 1.4 g
     bowl_radius_of_curvature_mm = 150.0  # 0.33 mm deep at 10 mm from the middle
     bowl_half_mm = 30.0
-    bowl_cells = 61
+    bowl_cells = 31  # 2 mm facets: smooth enough for a 150 mm curvature, and fewer contacts
     reset_spread_mm = 1.5  # where the bowl leaves the ball: not perfectly repeatable
     table_friction = 0.8
     # MuJoCo has no rolling resistance with plain (condim 3) contacts, and condim 6 makes

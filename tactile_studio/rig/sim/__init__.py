@@ -1,0 +1,1 @@
+"""The simulated rig: MuJoCo physics, tasks and the GelSight optical model."""

@@ -1,0 +1,158 @@
+"""The simulated rig behaves like the bench: what rolls, springs back, tips over, presses in."""
+
+import numpy as np
+import pytest
+
+from tactile_studio.rig import open_rig
+from tactile_studio.rig.images import pressure_centroid_px
+
+
+def image_centroid_mm(rig) -> np.ndarray:
+    """The pressure centre seen in the sensor's image, in sensor-frame mm."""
+    col, row = pressure_centroid_px(rig.sensor.read(), rig.sensor.background())
+    grid = rig.sensor.grid
+    h, w = grid.shape
+    s = grid.mm_per_px
+    return np.array([(col + 0.5 - w / 2) * s, (h / 2 - row - 0.5) * s])
+
+
+@pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0), (-0.7071, 0.7071)])
+def test_ball_rolls_opposite_to_the_sensor_at_half_its_speed(direction):
+    with open_rig("sim:ball", seed=1) as rig:
+        rig.press(0.8)
+        before_img, before_true = image_centroid_mm(rig), rig.ground_truth().contact_centroid_mm
+        d = 2.0 * np.asarray(direction)
+        for _ in range(2):
+            rig.stage.move_by(d[0], d[1], 0.0)
+        sensor_moved = 2 * d
+        image_moved = image_centroid_mm(rig) - before_img
+        true_moved = rig.ground_truth().contact_centroid_mm - before_true
+        for moved in (image_moved, true_moved):
+            along = moved @ sensor_moved / (sensor_moved @ sensor_moved)
+            across = np.linalg.norm(moved - along * sensor_moved)
+            assert -0.6 < along < -0.4, f"contact moved {along:.2f} x the sensor's motion"
+            assert across < 0.3
+        assert rig.ground_truth().force_n > 0.5  # still pressed: it rolled, not lost
+
+
+def test_ball_drifts_back_to_the_middle_after_lifting():
+    with open_rig("sim:ball", seed=2) as rig:
+        rig.press(0.8)
+        for _ in range(3):
+            rig.stage.move_by(-3.0, 0.0, 0.0)
+        off_centre = np.linalg.norm(rig.ground_truth().object_pos_mm[:2])
+        assert off_centre > 3.0
+        rig.stage.move_by(0.0, 0.0, 8.0)
+        rig.world.settle(3.0)
+        assert np.linalg.norm(rig.ground_truth().object_pos_mm[:2]) < 0.5 * off_centre
+
+
+def test_stick_deflects_when_dragged_and_springs_back_after_a_lift():
+    with open_rig("sim:stick", seed=0) as rig:
+        rig.press(0.8)
+        for _ in range(2):
+            rig.stage.move_by(2.0, 0.0, 0.0)
+        bent = rig.ground_truth().stick_deflection_deg
+        assert bent[1] > 8.0, f"stick deflection {bent}"  # +x drag tilts about +y
+        assert abs(bent[0]) < 1.0
+        assert bent[1] <= 22.5  # within the pivot's range
+        rig.stage.move_by(0.0, 0.0, 6.0)
+        rig.world.settle(0.5)
+        assert np.all(np.abs(rig.ground_truth().stick_deflection_deg) < 0.5)
+
+
+def test_stick_deflection_is_bounded_by_its_range():
+    with open_rig("sim:stick", seed=0) as rig:
+        rig.press(1.2)
+        for _ in range(4):
+            rig.stage.move_by(0.0, -3.0, 0.0)
+        assert np.all(np.abs(rig.ground_truth().stick_deflection_deg) <= 22.5)
+
+
+def test_die_rolls_to_a_neighbouring_face_and_reset_restores_the_start_face():
+    with open_rig("sim:die", seed=0) as rig:
+        task = rig.world.task
+        start = rig.ground_truth().die_top_face
+        assert start == task.start_face
+        rig.press(0.8)
+        for _ in range(3):
+            rig.stage.move_by(4.0, 0.0, 0.0)
+        rig.stage.move_by(0.0, 0.0, 10.0)
+        rig.world.settle(0.5)
+        after = rig.ground_truth().die_top_face
+        assert after != start
+        shared = set(task.faces[task.face_index(start)]) & set(task.faces[task.face_index(after)])
+        assert len(shared) == 2, "a roll tips the die over one edge onto a neighbour"
+        rig.reset()
+        assert rig.ground_truth().die_top_face == start
+
+
+def test_die_faces_are_numbered_once_with_opposites_summing_to_21():
+    with open_rig("sim:die") as rig:
+        task = rig.world.task
+        assert sorted(task.numbers) == list(range(1, 21))
+        for i, n in enumerate(task.normals):
+            j = int(np.argmin(task.normals @ n))
+            assert task.numbers[i] + task.numbers[j] == 21
+
+
+@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+def test_deeper_press_gives_larger_contact_area_and_force(spec):
+    readings = []
+    for depth in (0.3, 0.9):
+        with open_rig(spec, seed=0) as rig:
+            rig.press(depth)
+            readings.append(rig.ground_truth())
+    shallow, deep = readings
+    assert deep.force_n > shallow.force_n > 0.0
+    assert deep.contact_area_mm2 > shallow.contact_area_mm2 > 0.0
+
+
+@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+def test_typical_presses_indent_a_third_to_one_and_a_half_mm_at_half_to_five_newtons(spec):
+    with open_rig(spec, seed=0) as rig:
+        rig.press(0.8)
+        truth = rig.ground_truth()
+    assert 0.3 <= truth.max_indent_mm <= 1.5
+    assert 0.5 <= truth.force_n <= 5.0
+
+
+@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+def test_without_contact_the_image_is_the_background_within_the_noise(spec):
+    with open_rig(spec, seed=0) as rig:
+        assert rig.ground_truth().force_n == 0.0
+        diff = rig.sensor.read().astype(float) - rig.sensor.background().astype(float)
+        noise = rig.sensor.optics.config.noise_std
+        assert abs(diff.mean()) < 0.5
+        assert diff.std() < 1.5 * noise + 0.5
+
+
+@pytest.mark.parametrize("spec", ["sim:ball", "sim:die"])
+def test_the_same_seed_gives_the_same_frames(spec):
+    def run(seed):
+        with open_rig(spec, seed=seed) as rig:
+            rig.reset()
+            rig.press(0.6)
+            frames = [rig.sensor.read()]
+            for move in [(2.0, 0.0, 0.0), (0.0, -2.0, -0.2)]:
+                rig.stage.move_by(*move)
+                frames.append(rig.sensor.read())
+            return np.stack(frames), rig.ground_truth().object_pos_mm
+
+    a, pa = run(3)
+    b, pb = run(3)
+    c, _ = run(4)
+    assert np.array_equal(a, b) and np.array_equal(pa, pb)
+    assert not np.array_equal(a, c)
+
+
+def test_resets_are_seeded_and_vary():
+    with open_rig("sim:ball", seed=0) as rig:
+        rig.reset(seed=11)
+        first = rig.ground_truth().object_pos_mm
+        rig.reset(seed=11)
+        again = rig.ground_truth().object_pos_mm
+        rig.reset(seed=12)
+        other = rig.ground_truth().object_pos_mm
+    assert np.allclose(first, again)
+    assert not np.allclose(first, other)
