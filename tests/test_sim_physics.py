@@ -156,3 +156,19 @@ def test_resets_are_seeded_and_vary():
         other = rig.ground_truth().object_pos_mm
     assert np.allclose(first, again)
     assert not np.allclose(first, other)
+
+
+def test_an_episode_depends_only_on_its_reset_seed_not_on_the_history():
+    def episode(rig):
+        rig.reset(seed=42)
+        rig.press(0.6)
+        rig.stage.move_by(3.0, 1.0, 0.0)
+        return rig.sensor.read(), rig.ground_truth().object_pos_mm
+
+    with open_rig("sim:die", seed=0) as fresh:
+        a, pa = episode(fresh)
+    with open_rig("sim:die", seed=5) as used:
+        used.press(1.0)
+        used.stage.move_by(-4.0, 2.0, 0.0)
+        b, pb = episode(used)
+    assert np.array_equal(a, b) and np.array_equal(pa, pb)

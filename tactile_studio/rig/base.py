@@ -7,6 +7,7 @@ sensor up, away from the object. Images are RGB ``uint8 (H, W, 3)``.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -179,15 +180,26 @@ class Rig:
     Use :func:`tactile_studio.rig.open_rig` to make one.
     """
 
-    def __init__(self, stage: Stage, sensor: TactileSensor, *, spec: str, task: str | None = None):
+    def __init__(self, stage: Stage, sensor: TactileSensor, *, spec: str, task: str | None = None,
+                 start_mm=None):
         self.stage = stage
         self.sensor = sensor
         self.spec = spec
         self.task = task  # "ball", "stick", "die" where known
+        # A safe pose just above the object, where collection and runs begin (None: unknown).
+        self.start_mm = None if start_mm is None else finite_vector(start_mm, "start pose")
 
     @property
     def is_simulated(self) -> bool:
         return False
+
+    def force_n(self) -> float | None:
+        """The load cell's total normal force, N, where the rig has one (else None)."""
+        return None
+
+    def clock_s(self) -> float:
+        """Seconds on the rig's clock: wall time on hardware, simulated time in the simulator."""
+        return time.monotonic()
 
     def ground_truth(self) -> GroundTruth | None:
         """Simulator ground truth; ``None`` on real hardware."""

@@ -198,9 +198,15 @@ class GelOptics:
         self._background_u8 = np.clip(np.rint(background), 0, 255).astype(np.uint8)  # (H, W, 3)
         self._base = self._background_u8.astype(np.float32) + 0.5  # + 0.5: truncation rounds
         # Noise bank: drawing 230k normals per frame costs more than the whole render, so
-        # frames take random windows (and signs) of a larger seeded bank.
+        # frames take random windows (and signs) of a larger bank. The bank is fixed (like
+        # the background); the seed picks the windows, so reseed() alone replays a sequence.
         bank_size = 4 * h * w * 3 if config.noise_std > 0 else 0
-        self._noise_bank = self._rng.standard_normal(bank_size, dtype=np.float32) * np.float32(config.noise_std)
+        bank_rng = np.random.default_rng(0x6E15E)
+        self._noise_bank = bank_rng.standard_normal(bank_size, dtype=np.float32) * np.float32(config.noise_std)
+
+    def reseed(self, seed: int | np.random.Generator | None) -> None:
+        """Restart the noise sequence (the noise bank stays): frames after a seeded reset repeat."""
+        self._rng = np.random.default_rng(seed)
 
     @property
     def native_size(self) -> tuple[int, int]:

@@ -33,8 +33,10 @@ class SimStage:
 
     @property
     def position_mm(self) -> np.ndarray:
+        """Where the carriage is. The servo sits within ~0.02 mm of its target; the reading
+        is clipped to the travel box so that a position read back is always a valid target."""
         with self._world.lock:
-            return self._world.carriage_mm()
+            return self._limits.clip(self._world.carriage_mm())
 
     @property
     def limits(self) -> Limits:
@@ -143,13 +145,22 @@ class SimRig(Rig):
     """A rig whose stage and sensor share one simulated world, with ground truth."""
 
     def __init__(self, world: SimWorld, stage: SimStage, sensor: SimSensor, *, seed):
-        super().__init__(stage, sensor, spec=f"sim:{world.task.name}", task=world.task.name)
+        super().__init__(stage, sensor, spec=f"sim:{world.task.name}", task=world.task.name,
+                         start_mm=world.task.start_mm)
         self.world = world
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
     @property
     def is_simulated(self) -> bool:
         return True
+
+    def force_n(self) -> float:
+        """The simulated load cell (the gel pad's spring force), N."""
+        with self.world.lock:
+            return self.world.force_n()
+
+    def clock_s(self) -> float:
+        return self.world.sim_time_s
 
     def reset(self, seed: int | np.random.Generator | None = None) -> None:
         """Lift the sensor, put it at the task's start pose and reset the object.
@@ -165,8 +176,11 @@ class SimRig(Rig):
         lift_z = max(here[2], self.world.task.start_mm[2])
         if lift_z > here[2] + 1e-6:
             stage.move_to(here[0], here[1], lift_z)
+        self.world.reset_data()
         stage.reset_to(self.world.task.start_mm)
         self.world.task.reset(self.world, rng)
+        sensor: SimSensor = self.sensor  # type: ignore[assignment]
+        sensor.optics.reseed(rng.integers(2**63))
 
     def press(self, depth_mm: float, *, step_mm: float = 0.1, contact_n: float = 0.05) -> None:
         """Lower the sensor until the load cell feels contact, then press ``depth_mm`` deeper.
@@ -174,7 +188,7 @@ class SimRig(Rig):
         Stops at the bottom of the travel if nothing is touched.
         """
         stage: SimStage = self.stage  # type: ignore[assignment]
-        while self.world.force_n() < contact_n:
+        while self.force_n() < contact_n:
             here = stage.position_mm
             if here[2] - step_mm < stage.limits.z_mm[0]:
                 return
@@ -222,9 +236,11 @@ def open_sim_rig(
 ) -> SimRig:
     """Build the simulated rig of a task, reset to its start state."""
     sim_task = make_task(task)
-    world = SimWorld(sim_task, physics)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     gel = GelOptics(optics, seed=rng.integers(2**32))
+    cfg = gel.config
+    field_half_mm = (cfg.width_px * cfg.mm_per_px / 2, cfg.height_px * cfg.mm_per_px / 2)
+    world = SimWorld(sim_task, physics, pad_half_mm=field_half_mm)
     rig = SimRig(world, SimStage(world, sim_task.limits), SimSensor(world, gel), seed=rng)
     rig.reset()
     return rig

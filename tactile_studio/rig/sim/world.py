@@ -39,14 +39,13 @@ class PhysicsConfig:
     pad_mass_kg: float = 0.05  # the gel and its backing; lighter pads ring against contacts
     gel_travel_mm: float = 3.0  # the gel bottoms out on its backing here
     gel_friction: float = 1.0  # silicone gel grips
-    pad_half_mm: float = 20.0  # the 40 mm sensor face
     carriage_mass_kg: float = 2.0
     carriage_kp_n_per_m: float = 2e5  # a CNC does not yield: 5 N shifts it by 0.025 mm
     realtime: bool = False  # sleep so that simulated motion takes wall-clock time (the studio)
 
     def __post_init__(self) -> None:
         for name in ("timestep_s", "feed_mm_min", "gel_stiffness_n_per_mm", "gel_travel_mm",
-                     "gel_friction", "pad_half_mm", "pad_mass_kg", "carriage_mass_kg", "carriage_kp_n_per_m"):
+                     "gel_friction", "pad_mass_kg", "carriage_mass_kg", "carriage_kp_n_per_m"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"PhysicsConfig.{name} must be a positive number, got {value!r}")
@@ -54,12 +53,12 @@ class PhysicsConfig:
             raise ConfigError(f"PhysicsConfig.settle_s must be >= 0, got {self.settle_s!r}")
 
 
-def _world_xml(task: SimTask, cfg: PhysicsConfig) -> str:
+def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float]) -> str:
     pad_mass = cfg.pad_mass_kg
     k = cfg.gel_stiffness_n_per_mm * 1000.0
     damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
     kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
-    half = cfg.pad_half_mm * MM
+    hx, hy = (v * MM for v in pad_half_mm)
     return f"""
 <mujoco model="tactile-rig-{task.name}">
   <compiler angle="radian" autolimits="true"/>
@@ -78,7 +77,7 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig) -> str:
       <body name="pad" pos="0 0 0" gravcomp="1">
         <joint name="gel" type="slide" axis="0 0 1" stiffness="{k}" damping="{damping}"
                range="-0.0002 {cfg.gel_travel_mm * MM}"/>
-        <geom name="pad" type="box" size="{half} {half} 0.002" pos="0 0 0.002" mass="{pad_mass}"
+        <geom name="pad" type="box" size="{hx} {hy} 0.002" pos="0 0 0.002" mass="{pad_mass}"
               friction="{cfg.gel_friction} 0.005 0.0001" contype="2" conaffinity="2"
               {STIFF_CONTACT}/>
       </body>
@@ -105,10 +104,17 @@ class SimWorld:
     same lock, so a live view and a running job can share the world.
     """
 
-    def __init__(self, task: SimTask, config: PhysicsConfig | None = None):
+    def __init__(self, task: SimTask, config: PhysicsConfig | None = None, *,
+                 pad_half_mm: tuple[float, float] = (16.0, 12.0)):
+        """Args:
+            task: the object on the bench.
+            config: physics settings.
+            pad_half_mm: half the gel's size in x and y; the simulated rig makes it the
+                camera's field of view, so every contact is seen.
+        """
         self.task = task
         self.config = config or PhysicsConfig()
-        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config))
+        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm))
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         jnt = self.model.joint
@@ -117,11 +123,15 @@ class SimWorld:
         self._gel_qadr = jnt("gel").qposadr[0]
         self._gel_vadr = jnt("gel").dofadr[0]
         self._gel_k = self.config.gel_stiffness_n_per_mm * 1000.0
-        self.sim_time_s = 0.0
         task.bind(self.model, self.data)
         self.teleport_carriage(task.start_mm)  # never start with the gel inside the object
 
     # -- state ------------------------------------------------------------------------
+    @property
+    def sim_time_s(self) -> float:
+        """Simulated seconds since the last :meth:`reset_data`."""
+        return float(self.data.time)
+
     def carriage_mm(self) -> np.ndarray:
         """(3,) where the undeformed gel surface is, mm."""
         return self.data.qpos[self._stage_qadr] / MM
@@ -133,6 +143,13 @@ class SimWorld:
     def force_n(self) -> float:
         """Total normal force on the gel (the simulated load cell), N."""
         return max(0.0, float(self.data.qpos[self._gel_qadr]) * self._gel_k)
+
+    def reset_data(self) -> None:
+        """Forget all dynamic state (velocities, solver warm starts) before a reset, so an
+        episode depends only on its reset's seed, not on the episodes before it."""
+        with self.lock:
+            mujoco.mj_resetData(self.model, self.data)
+        self.teleport_carriage(self.task.start_mm)
 
     # -- motion -----------------------------------------------------------------------
     def teleport_carriage(self, position_mm) -> None:
@@ -173,7 +190,6 @@ class SimWorld:
                     if i < n_move:
                         self.data.ctrl[:3] = start + (target - start) * profile[i]
                     mujoco.mj_step(self.model, self.data)
-                self.sim_time_s += (min(i0 + chunk, n_move + n_settle) - i0) * cfg.timestep_s
             if cfg.realtime:
                 ahead_s = (i0 + chunk) * cfg.timestep_s - (time.perf_counter() - wall_start)
                 if ahead_s > 0:
@@ -185,7 +201,6 @@ class SimWorld:
         with self.lock:
             for _ in range(int(math.ceil(seconds / self.config.timestep_s))):
                 mujoco.mj_step(self.model, self.data)
-            self.sim_time_s += seconds
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         """A consistent (qpos, carriage_mm) copy for rendering outside the lock."""

@@ -1,6 +1,6 @@
 """Analog stick: a thumbstick on a two-axis pivot with spring return and a textured cap.
 
-The cap is a shallow dome with a dimple in the middle and a ring of radial ridges. A flat
+The cap is a shallow dome with a raised dot in the middle and a ring of radial ridges. A flat
 gel pressed on it touches a disc around the dome's highest point, so the imprint shows
 where on the cap the finger is, and the texture's offset within that disc shows how far
 the stick leans. (A concave cap under a flat, rigid pad would touch only its far rim,
@@ -39,7 +39,9 @@ class StickTask(SimTask):
     cap_radius_mm = 6.0
     cap_half_height_mm = 1.5
     dome_radius_mm = 9.0  # radius of curvature of the cap's top
-    dimple = (1.2, 0.25)  # radius, depth of the centre dimple, mm
+    # Relief only ever rises above the collision sphere, so wherever the physics touches the
+    # gel the image shows contact too (the relief adds at most 0.3 mm of indentation).
+    centre_dot = (0.9, 0.2)  # radius, height of the raised dot that marks the cap's centre, mm
     ridge_count = 12
     ridge_ring_mm = (2.6, 4.8)
     ridge_height_mm = 0.3
@@ -108,17 +110,17 @@ class StickTask(SimTask):
         return {"stick_deflection_deg": np.degrees(qpos[self._qadr])}
 
     def cap_relief_mm(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Height of the cap's top surface below its apex, at cap-local (u, v) mm (<= 0)."""
+        """Height of the cap's top surface relative to the dome's apex, at cap-local (u, v) mm."""
         rho2 = u * u + v * v
         rho = np.sqrt(rho2)
         r = self.dome_radius_mm
         dome = np.sqrt(np.maximum(r * r - rho2, 0.0)) - r
-        dimple_r, dimple_depth = self.dimple
-        dimple = -dimple_depth * np.clip(1.0 - rho2 / dimple_r**2, 0.0, None)
+        dot_r, dot_height = self.centre_dot
+        dot = dot_height * np.clip(1.0 - rho2 / dot_r**2, 0.0, None) ** 0.5
         lo, hi = self.ridge_ring_mm
         radial = np.clip(np.sin(np.pi * (rho - lo) / (hi - lo)), 0.0, None) * ((rho > lo) & (rho < hi))
         angular = np.clip(np.cos(self.ridge_count * np.arctan2(v, u)), 0.0, None) ** 4
-        return dome + dimple + self.ridge_height_mm * radial * angular
+        return dome + dot + self.ridge_height_mm * radial * angular
 
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         out = np.zeros(grid.shape, np.float32)

@@ -1,0 +1,59 @@
+"""``tactile-studio collect``: autonomous random exploration into a dataset directory."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect",
+        help="collect random-exploration episodes (the paper's protocol) into a dataset",
+        description="Reset, press into the object, take random actions (each held for the action "
+        "repeat) with an image every step, lift, save; repeat. Ctrl-C stops cleanly: every "
+        "episode already written stays, and --resume continues.",
+    )
+    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die | path/to/rig.toml")
+    p.add_argument("--episodes", type=int, required=True, help="episodes the dataset should hold")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory, e.g. recordings/datasets/ball")
+    p.add_argument("--workers", type=int, default=1, help="parallel collector processes (simulated rigs)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue an existing dataset with the same settings")
+    p.add_argument("--steps", type=int, default=None, help="actions per episode (default: 15 ball/stick, 18 die)")
+    p.add_argument("--action-xy-mm", type=float, default=6.0, help="random x/y displacement bound per step (mm)")
+    p.add_argument("--action-z-mm", type=float, default=0.5, help="random z displacement bound per step (mm)")
+    p.add_argument("--native", action="store_true", help="also save the native frames (about 25x the disk)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from tactile_studio.data.collect import CollectConfig, collect
+
+    cfg = CollectConfig(episodes=args.episodes, num_actions=args.steps, action_xy_mm=args.action_xy_mm,
+                        action_z_mm=args.action_z_mm, save_native=args.native, seed=args.seed)
+    cancel = threading.Event()
+    bar = tqdm(total=args.episodes, unit="ep", dynamic_ncols=True, file=sys.stdout)
+
+    def on_progress(p):  # tqdm shows the rate (episodes/s) and the ETA
+        bar.update(p.done - bar.n)
+
+    def on_sigint(signum, frame):
+        cancel.set()
+        bar.write("stopping after the episodes in flight (they are dropped); written episodes are kept")
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        final = collect(args.rig, args.out, cfg, workers=args.workers, resume=args.resume,
+                        progress=on_progress, cancel=cancel)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        bar.close()
+    print(f"{args.out}: {final.done}/{final.total} episodes; {final.written_now} written in "
+          f"{final.elapsed_s:.1f} s ({final.episodes_per_s:.1f} ep/s)")
+    return 130 if cancel.is_set() else 0

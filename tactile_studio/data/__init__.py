@@ -1,0 +1,1 @@
+"""Episodes on disk and as tensors: the format, the collector, the training windows."""

@@ -1,0 +1,370 @@
+"""Autonomous data collection: the paper's random exploration, one episode at a time.
+
+Per episode (paper, Sec. IV and appendix): reset the task; go to the start pose above the
+object with a small random offset; press down until contact; take ``num_actions`` steps
+of random displacements, each action held for ``action_repeat`` steps, with an image at
+every step and the contact guard active; lift; save. No rewards, no labels.
+
+The same :func:`collect` serves the CLI and the studio: it reports through a progress
+callback and stops cleanly when its cancel event is set.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from tactile_studio.data.episodes import (
+    DatasetMeta,
+    Episode,
+    episode_indices,
+    read_meta,
+    remove_stale_temporaries,
+    write_episode,
+    write_meta,
+)
+from tactile_studio.data.resets import ResetHook, default_reset
+from tactile_studio.errors import ConfigError, ContactLimitError, RecordingError
+from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
+from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+
+TASK_ACTIONS = {"ball": 15, "stick": 15, "die": 18}  # episode lengths of the authors' configs
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """The exploration protocol. Defaults follow the paper where it says, else sensible."""
+
+    episodes: int = 100
+    num_actions: int | None = None  # T per episode; None = the task's (15 ball/stick, 18 die)
+    action_repeat: int = 3  # each random action is held for 3 steps, an image every step
+    action_xy_mm: float = 6.0  # +- per step in x and y, as in the paper
+    action_z_mm: float = 0.5  # +- per step in z: a smaller range keeps the finger in contact
+    press_depth_mm: tuple[float, float] = (0.3, 1.0)  # drawn per episode: press past first contact
+    depth_band_mm: tuple[float, float] = (0.15, 1.4)  # z stays this far below first contact
+    start_jitter_mm: float = 2.0  # random x/y offset of the start pose
+    contact_step_mm: float = 0.2  # descent step while looking for contact
+    contact_force_n: float = 0.05  # contact where a load cell reads above this...
+    contact_deviation: float = 6.0  # ...or, without one, the image deviates this much (levels)
+    max_force_n: float = 6.0  # the guard refuses further downward moves above this
+    relief_mm: float = 0.4  # the depth band moves up (too much force) or down (contact lost) by this
+    max_deviation: float = 120.0  # the image-based guard limit (levels), for rigs without force
+    save_native: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise ConfigError(f"CollectConfig.episodes must be a positive integer, got {self.episodes!r}")
+        if self.num_actions is not None and (not isinstance(self.num_actions, int) or self.num_actions < 1):
+            raise ConfigError(f"CollectConfig.num_actions must be a positive integer, got {self.num_actions!r}")
+        if not isinstance(self.action_repeat, int) or self.action_repeat < 1:
+            raise ConfigError(f"CollectConfig.action_repeat must be a positive integer, got {self.action_repeat!r}")
+        for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm",
+                     "contact_force_n", "contact_deviation", "max_force_n", "max_deviation", "relief_mm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"CollectConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("press_depth_mm", "depth_band_mm"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"CollectConfig.{name} must be (low, high) with 0 <= low <= high, got {(lo, hi)}")
+
+    def for_task(self, task: str | None) -> CollectConfig:
+        """This config with ``num_actions`` filled in from the task."""
+        if self.num_actions is not None:
+            return self
+        return replace(self, num_actions=TASK_ACTIONS.get(task or "", 15))
+
+
+@dataclass(frozen=True)
+class Progress:
+    """What a collection run reports after each episode."""
+
+    done: int  # episodes in the dataset
+    total: int
+    written_now: int  # episodes written by this run
+    elapsed_s: float
+
+    @property
+    def episodes_per_s(self) -> float:
+        return self.written_now / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+    @property
+    def eta_s(self) -> float | None:
+        rate = self.episodes_per_s
+        return (self.total - self.done) / rate if rate > 0 else None
+
+
+class Cancelled(Exception):
+    """Raised inside an episode when the cancel event is set; the episode is dropped."""
+
+
+def _contact_now(rig: Rig, cfg: CollectConfig, background: np.ndarray) -> bool:
+    force = rig.force_n()
+    if force is not None:
+        return force >= cfg.contact_force_n
+    return deviation(rig.sensor.read(), background) >= cfg.contact_deviation
+
+
+def _guard(rig: Rig, cfg: CollectConfig) -> GuardedStage:
+    has_force = rig.force_n() is not None
+    guard_cfg = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
+                            step_mm=1.0)
+    return GuardedStage(rig.stage, rig.sensor, guard_cfg, force_n=rig.force_n if has_force else None)
+
+
+def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
+                    reset: ResetHook | None = None, cancel: threading.Event | None = None) -> Episode:
+    """Run one exploration episode on ``rig`` (see the module docstring) and return it."""
+    cfg = cfg.for_task(rig.task)
+    stage = _guard(rig, cfg)
+    limits = stage.limits
+    (reset or default_reset(rig))(rig, rng)
+    background = rig.sensor.background()
+    start = rig.start_mm if rig.start_mm is not None else np.asarray(stage.position_mm)
+    jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
+    stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
+
+    def check_cancel():
+        if cancel is not None and cancel.is_set():
+            raise Cancelled
+
+    # Press down until contact, then a random depth further.
+    while not _contact_now(rig, cfg, background):
+        check_cancel()
+        here = np.asarray(stage.position_mm)
+        if here[2] - cfg.contact_step_mm < limits.z_mm[0]:
+            raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the start pose?")
+        stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
+    z_contact = float(stage.position_mm[2])
+    z_lo = max(limits.z_mm[0], z_contact - cfg.depth_band_mm[1])
+    z_hi = min(limits.z_mm[1], z_contact - cfg.depth_band_mm[0])
+    commanded = np.asarray(stage.position_mm, dtype=float).copy()
+    commanded[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), z_lo, z_hi)
+    _guarded_move(stage, commanded)
+    commanded = np.asarray(stage.position_mm, dtype=float)
+
+    t0 = rig.clock_s()
+    frames, natives, positions, times, forces, contacts, truths, actions = [], [], [], [], [], [], [], []
+
+    def observe():
+        frame = rig.sensor.read()
+        frames.append(to_model_image(frame, MODEL_SIZE))
+        if cfg.save_native:
+            natives.append(frame)
+        positions.append(np.asarray(stage.position_mm, dtype=np.float32))
+        times.append(rig.clock_s() - t0)
+        force = rig.force_n()
+        forces.append(np.nan if force is None else force)
+        contacts.append(force >= cfg.contact_force_n if force is not None
+                        else deviation(frame, background) >= cfg.contact_deviation)
+        truths.append(rig.ground_truth())
+
+    observe()
+    action = np.zeros(3)
+    for t in range(cfg.num_actions):
+        check_cancel()
+        if t % cfg.action_repeat == 0:
+            action = np.array([*rng.uniform(-cfg.action_xy_mm, cfg.action_xy_mm, size=2),
+                               rng.uniform(-cfg.action_z_mm, cfg.action_z_mm)])
+        # The depth band follows the object's top: a die tipping onto an edge rises into
+        # the gel (too much force: back off), a ball rolling off the bowl's rim drops away.
+        force = rig.force_n()
+        if force is not None and force > cfg.max_force_n:
+            shift = cfg.relief_mm
+        elif not contacts[-1]:
+            shift = -cfg.relief_mm
+        else:
+            shift = 0.0
+        z_lo = float(np.clip(z_lo + shift, limits.z_mm[0], limits.z_mm[1]))
+        z_hi = float(np.clip(z_hi + shift, z_lo, limits.z_mm[1]))
+        target = limits.clip(commanded + action)
+        target[2] = np.clip(target[2], z_lo, z_hi)
+        target = _guarded_move(stage, target)
+        actions.append((target - commanded).astype(np.float32))
+        commanded = target
+        observe()
+    stage.move_to(*limits.clip(np.array([commanded[0], commanded[1], max(commanded[2], start[2])])))
+    return _assemble(frames, natives, positions, times, forces, contacts, truths, actions)
+
+
+def _guarded_move(stage: GuardedStage, target: np.ndarray) -> np.ndarray:
+    """Move to ``target``; if the guard refuses the downward part, move only sideways.
+
+    Returns the target that was actually commanded.
+    """
+    try:
+        stage.move_to(*target)
+        return np.asarray(target, dtype=float)
+    except ContactLimitError:
+        here = np.asarray(stage.position_mm, dtype=float)
+        sideways = np.array([target[0], target[1], max(here[2], target[2])])
+        stage.move_to(*sideways)
+        return sideways
+
+
+def _assemble(frames, natives, positions, times, forces, contacts, truths, actions) -> Episode:
+    optional: dict[str, np.ndarray] = {}
+    if natives:
+        optional["native"] = np.stack(natives)
+    force = np.asarray(forces, dtype=np.float32)
+    if np.isfinite(force).all():
+        optional["force"] = force
+    if truths[0] is not None:
+        optional["truth_object_pos"] = np.stack([g.object_pos_mm for g in truths]).astype(np.float32)
+        optional["truth_centroid"] = np.stack([
+            g.contact_centroid_mm if g.contact_centroid_mm is not None else np.full(2, np.nan) for g in truths
+        ]).astype(np.float32)
+        if truths[0].die_top_face is not None:
+            optional["truth_die_face"] = np.array([g.die_top_face for g in truths], dtype=np.int16)
+        if truths[0].stick_deflection_deg is not None:
+            optional["truth_stick_deg"] = np.stack([g.stick_deflection_deg for g in truths]).astype(np.float32)
+    return Episode(images=np.stack(frames), actions=np.stack(actions).astype(np.float32),
+                   positions=np.stack(positions).astype(np.float32), timestamps=np.asarray(times, dtype=np.float64),
+                   contact=np.asarray(contacts, dtype=bool), optional=optional)
+
+
+def episode_rng(seed: int, index: int) -> np.random.Generator:
+    """Episode ``index``'s generator: the same dataset whatever the number of workers."""
+    return np.random.default_rng([seed, index])
+
+
+def _meta_for(rig: Rig, cfg: CollectConfig) -> DatasetMeta:
+    return DatasetMeta(rig=rig.spec, task=rig.task, image_size=MODEL_SIZE,
+                       native_size=tuple(rig.sensor.native_size) if cfg.save_native else None,
+                       action_repeat=cfg.action_repeat,
+                       action_bounds_mm=(cfg.action_xy_mm, cfg.action_xy_mm, cfg.action_z_mm),
+                       num_actions=cfg.num_actions, seed=cfg.seed)
+
+
+def _check_resumable(existing: DatasetMeta, wanted: DatasetMeta, root: Path) -> None:
+    for key in ("rig", "task", "image_size", "native_size", "action_repeat", "action_bounds_mm", "num_actions", "seed"):
+        a, b = getattr(existing, key), getattr(wanted, key)
+        if (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):
+            raise ConfigError(f"cannot resume {root}: its {key} is {a!r} but this run asks for {b!r}; "
+                              "use the same settings or a new --out directory")
+
+
+def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: DatasetMeta, queue, cancel,
+            parent_pid: int) -> None:
+    try:
+        with open_rig(spec, seed=cfg.seed) as rig:
+            for index in indices:
+                if cancel.is_set() or os.getppid() != parent_pid:  # stopped, or the parent was killed
+                    break
+                try:
+                    episode = collect_episode(rig, cfg, episode_rng(cfg.seed, index), cancel=cancel)
+                except Cancelled:
+                    break
+                write_episode(Path(root), index, episode, meta)
+                queue.put(("done", index))
+    except BaseException as exc:  # report, so the parent can stop the run with the reason
+        queue.put(("error", f"{exc.__class__.__name__}: {exc}"))
+    finally:
+        queue.put(("exit", None))
+
+
+def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 1, resume: bool = False,
+            progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
+            reset: ResetHook | None = None) -> Progress:
+    """Collect ``cfg.episodes`` episodes into ``out_dir``.
+
+    Args:
+        rig_spec: the rig to explore with (``sim:ball``, ..., or a rig.toml path).
+        out_dir: the dataset directory; created if needed.
+        cfg: the protocol.
+        workers: processes collecting in parallel (simulated rigs only).
+        resume: continue an existing dataset (same settings) instead of refusing to touch it.
+        progress: called after every episode written.
+        cancel: set it to stop after the episodes in flight are dropped.
+        reset: hardware reset hook (see :mod:`tactile_studio.data.resets`); the simulator resets itself.
+
+    Returns:
+        The final :class:`Progress`.
+    """
+    root = Path(out_dir)
+    cancel = cancel or threading.Event()
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    with open_rig(rig_spec, seed=cfg.seed) as rig:
+        cfg = cfg.for_task(rig.task)
+        meta = _meta_for(rig, cfg)
+        if workers > 1 and not rig.is_simulated:
+            raise ConfigError("several workers need several rigs: use --workers 1 with hardware")
+        existing = episode_indices(root)
+        if (root / "meta.json").exists() or existing:
+            if not resume:
+                raise ConfigError(f"{root} already holds a dataset; pass --resume to continue it or choose a new --out")
+            _check_resumable(read_meta(root), meta, root)
+            remove_stale_temporaries(root)
+        todo = [i for i in range(cfg.episodes) if i not in set(existing)]
+        write_meta(root, replace(meta, episodes=len(existing)))
+        start = time.perf_counter()
+        done = len(set(existing) & set(range(cfg.episodes)))
+        state = Progress(done=done, total=cfg.episodes, written_now=0, elapsed_s=0.0)
+        if progress:
+            progress(state)
+
+        def advance():
+            nonlocal state
+            state = Progress(done=state.done + 1, total=cfg.episodes, written_now=state.written_now + 1,
+                             elapsed_s=time.perf_counter() - start)
+            if progress:
+                progress(state)
+
+        if workers == 1:
+            for index in todo:
+                if cancel.is_set():
+                    break
+                try:
+                    episode = collect_episode(rig, cfg, episode_rng(cfg.seed, index), reset=reset, cancel=cancel)
+                except Cancelled:
+                    break
+                write_episode(root, index, episode, meta)
+                advance()
+    if workers > 1 and todo:
+        _run_workers(rig_spec, root, cfg, todo, meta, workers, cancel, advance)
+    write_meta(root, replace(meta, episodes=len(episode_indices(root))))
+    return state
+
+
+def _run_workers(rig_spec, root, cfg, todo, meta, workers, cancel, advance) -> None:
+    ctx = mp.get_context("spawn")
+    queue, mp_cancel = ctx.Queue(), ctx.Event()
+    procs = [ctx.Process(target=_worker, args=(rig_spec, str(root), cfg, todo[k::workers], meta, queue, mp_cancel,
+                                                         os.getpid()),
+                         daemon=True) for k in range(min(workers, len(todo)))]
+    for p in procs:
+        p.start()
+    running, error = len(procs), None
+    try:
+        while running:
+            if cancel.is_set():
+                mp_cancel.set()
+            try:
+                kind, payload = queue.get(timeout=0.2)
+            except Exception:  # queue.Empty: poll the cancel flag and the workers' health
+                if not any(p.is_alive() for p in procs) and queue.empty():
+                    break
+                continue
+            if kind == "done":
+                advance()
+            elif kind == "error":
+                error = payload
+                mp_cancel.set()
+            elif kind == "exit":
+                running -= 1
+    finally:
+        mp_cancel.set()
+        for p in procs:
+            p.join(timeout=30)
+    if error:
+        raise RecordingError(f"a collection worker failed: {error}")

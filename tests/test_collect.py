@@ -1,0 +1,116 @@
+"""Autonomous collection on the simulated rig: protocol, determinism, kill -9 and resume."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tactile_studio.data.collect import CollectConfig, collect
+from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_episode
+from tactile_studio.errors import ConfigError
+
+
+def arrays_of(root):
+    store = EpisodeStore(root)
+    return {i: store.read(i).arrays() for i in store.indices()}
+
+
+def assert_same_datasets(a, b):
+    assert a.keys() == b.keys()
+    for i in a:
+        assert a[i].keys() == b[i].keys()
+        for name in a[i]:
+            assert np.array_equal(a[i][name], b[i][name], equal_nan=True), (i, name)
+
+
+@pytest.mark.parametrize("task, steps", [("ball", 15), ("stick", 15), ("die", 18)])
+def test_protocol_on_each_task(tmp_path, task, steps):
+    cfg = CollectConfig(episodes=2, seed=3)
+    final = collect(f"sim:{task}", tmp_path, cfg)
+    assert final.done == 2
+    store = EpisodeStore(tmp_path)
+    assert store.meta.num_actions == steps and store.meta.action_repeat == 3 and store.meta.episodes == 2
+    for i in store.indices():
+        ep = store.read(i)
+        assert ep.images.shape == (steps + 1, 48, 64, 3)
+        # Each random action is held for action_repeat steps (unless the travel box clipped it).
+        assert np.all(np.abs(ep.actions[:, :2]) <= 6.0 + 1e-5) and np.all(np.abs(ep.actions[:, 2]) <= 0.5 + 1e-5)
+        assert np.allclose(np.diff(ep.positions, axis=0), ep.actions, atol=0.05)
+        # Every saved image is from a contact state where the protocol says so, and the
+        # simulator's ground truth agrees with the protocol's contact flag.
+        force = ep.optional["force"]
+        assert ep.contact[0], "the first image is taken after pressing into contact"
+        assert np.array_equal(ep.contact, force >= cfg.contact_force_n)
+        truth_contact = ~np.isnan(ep.optional["truth_centroid"][:, 0])
+        assert np.all(truth_contact[ep.contact])
+        assert np.all(np.diff(ep.timestamps) > 0)
+
+
+def test_ball_and_stick_stay_in_contact_throughout(tmp_path):
+    for task in ("ball", "stick"):
+        collect(f"sim:{task}", tmp_path / task, CollectConfig(episodes=3, seed=0))
+        for ep in arrays_of(tmp_path / task).values():
+            assert ep["contact"].all(), task
+
+
+def test_same_seed_same_dataset_whatever_the_workers(tmp_path):
+    collect("sim:ball", tmp_path / "one", CollectConfig(episodes=4, seed=7))
+    collect("sim:ball", tmp_path / "two", CollectConfig(episodes=4, seed=7), workers=2)
+    collect("sim:ball", tmp_path / "other", CollectConfig(episodes=4, seed=8))
+    assert_same_datasets(arrays_of(tmp_path / "one"), arrays_of(tmp_path / "two"))
+    with pytest.raises(AssertionError):
+        assert_same_datasets(arrays_of(tmp_path / "one"), arrays_of(tmp_path / "other"))
+
+
+def test_existing_dataset_needs_resume_with_the_same_settings(tmp_path):
+    collect("sim:ball", tmp_path, CollectConfig(episodes=1, seed=0))
+    with pytest.raises(ConfigError, match="--resume"):
+        collect("sim:ball", tmp_path, CollectConfig(episodes=2, seed=0))
+    with pytest.raises(ConfigError, match="seed"):
+        collect("sim:ball", tmp_path, CollectConfig(episodes=2, seed=1), resume=True)
+    collect("sim:ball", tmp_path, CollectConfig(episodes=2, seed=0), resume=True)
+    assert episode_indices(tmp_path) == [0, 1]
+
+
+def test_cancel_stops_cleanly_and_keeps_what_was_written(tmp_path):
+    cancel = threading.Event()
+    seen = []
+
+    def progress(p):
+        seen.append(p.done)
+        if p.done >= 2:
+            cancel.set()
+
+    final = collect("sim:ball", tmp_path, CollectConfig(episodes=50, seed=0), progress=progress, cancel=cancel)
+    assert 2 <= final.done < 50
+    assert EpisodeStore(tmp_path).meta.episodes == len(episode_indices(tmp_path)) == final.done
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_kill_9_mid_run_leaves_a_dataset_that_loads_and_resumes(tmp_path, workers):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "tactile_studio.cli", "collect", "--rig", "sim:ball", "--episodes", "400",
+           "--out", str(out), "--seed", "5", "--workers", str(workers)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 60
+    while len(episode_indices(out)) < 4 and time.time() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    time.sleep(0.5)  # orphaned workers notice the parent is gone and stop
+    written = episode_indices(out)
+    assert len(written) >= 4
+    for i in written:  # every complete file loads
+        read_episode(out / "episodes" / f"ep_{i:06d}.npz")
+    n = max(written) + 2
+    done = subprocess.run([*cmd[:7], str(n), *cmd[8:], "--resume"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert episode_indices(out) == list(range(n))
+    assert not list((out / "episodes").glob(".*.tmp"))
+    collect("sim:ball", tmp_path / "clean", CollectConfig(episodes=n, seed=5))
+    assert_same_datasets(arrays_of(out), arrays_of(tmp_path / "clean"))
