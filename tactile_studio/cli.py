@@ -14,7 +14,7 @@ import sys
 from tactile_studio import __version__
 from tactile_studio.errors import TactileStudioError
 
-COMMANDS = ("snapshot", "bench_sim")
+COMMANDS = ("snapshot", "bench_rig", "stage", "collect")
 
 
 def build_parser() -> argparse.ArgumentParser:

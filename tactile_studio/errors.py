@@ -30,3 +30,19 @@ class DeviceNotConnectedError(TactileStudioError, ConnectionError):
 
 class RecordingError(TactileStudioError, ValueError):
     """A recording, checkpoint or goal file that is missing, truncated or malformed."""
+
+
+class DeviceProtocolError(DeviceNotConnectedError):
+    """A device answered, but not in the protocol we expect (not GRBL, too old, garbage)."""
+
+
+class DeviceTimeoutError(TactileStudioError, TimeoutError):
+    """A device did not answer, or a motion did not finish, within its timeout."""
+
+
+class StageCommandError(TactileStudioError, RuntimeError):
+    """The stage controller refused a command; the message carries its documented reason."""
+
+
+class ContactLimitError(StageLimitError):
+    """The contact guard refused or stopped a downward move: the gel is pressed too hard."""

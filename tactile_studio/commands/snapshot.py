@@ -73,11 +73,11 @@ def run(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
         raise ConfigError(f"could not write {args.out}")
-    centroid = "none" if truth.contact_centroid_mm is None else np.array2string(truth.contact_centroid_mm, precision=2)
+    centroid = "none" if truth.contact_centroid_mm is None else np.array2string(truth.contact_centroid_mm, precision=2, suppress_small=True)
     print(f"wrote {args.out} ({image.shape[1]}x{image.shape[0]}); force {truth.force_n:.2f} N, "
           f"indent {truth.max_indent_mm:.2f} mm, contact area {truth.contact_area_mm2:.1f} mm^2, "
           f"centroid {centroid} mm"
           + (f", die top face {truth.die_top_face}" if truth.die_top_face is not None else "")
-          + (f", stick {np.array2string(truth.stick_deflection_deg, precision=1)} deg"
+          + (f", stick {np.array2string(truth.stick_deflection_deg, precision=1, suppress_small=True)} deg"
              if truth.stick_deflection_deg is not None else ""))
     return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from tactile_studio.errors import RigSpecError
@@ -15,7 +17,8 @@ def open_rig(spec: str = "sim:ball", *, seed: int | np.random.Generator | None =
     """Open a rig.
 
     Args:
-        spec: ``sim:ball``, ``sim:stick`` or ``sim:die`` for the simulated rig.
+        spec: ``sim:ball``, ``sim:stick`` or ``sim:die`` for the simulated rig, or the path
+            of a ``rig.toml`` describing a real (or partly simulated) rig; see docs/real-rig.md.
         seed: seeds the simulator's resets and sensor noise (ignored by hardware).
 
     Returns:
@@ -23,6 +26,7 @@ def open_rig(spec: str = "sim:ball", *, seed: int | np.random.Generator | None =
 
     Raises:
         RigSpecError: the spec names nothing we can open; the message lists the valid ones.
+        ConfigError: the rig.toml is invalid (the message names the key); nothing was opened.
     """
     if not isinstance(spec, str):
         raise RigSpecError(f"a rig spec must be a string such as 'sim:ball', got {spec!r}")
@@ -31,4 +35,11 @@ def open_rig(spec: str = "sim:ball", *, seed: int | np.random.Generator | None =
         from tactile_studio.rig.sim.rig import open_sim_rig
 
         return open_sim_rig(text.split(":", 1)[1], seed=seed)
-    raise RigSpecError(f"unknown rig spec {spec!r}; valid specs are: {', '.join(SIM_SPECS)}")
+    if text.endswith(".toml"):
+        path = Path(text).expanduser()
+        if not path.is_file():
+            raise RigSpecError(f"rig file {spec!r} does not exist")
+        from tactile_studio.rig.config import open_rig_from_toml
+
+        return open_rig_from_toml(path, seed=seed)
+    raise RigSpecError(f"unknown rig spec {spec!r}; valid specs are: {', '.join(SIM_SPECS)}, or path/to/rig.toml")

@@ -1,0 +1,93 @@
+"""``tactile-studio stage``: check a stage from a shell (status, jog, home, unlock, stop).
+
+With a ``rig.toml`` only the stage is opened (no camera needed, so an unplugged camera
+never keeps you from stopping), except for ``jog`` on a rig with a ``[guard]``: then the
+whole rig opens so that the contact guard protects the gel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stage",
+        help="check a stage: status, jog DX DY DZ, home, unlock, stop",
+        description="Talk to the rig's stage from a shell. Positions are machine coordinates in mm; "
+        "+z moves the sensor up, away from the object.",
+    )
+    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick, sim:die or path/to/rig.toml")
+    p.add_argument("-v", "--verbose", action="store_true", help="show the driver's log (GRBL lines, warnings)")
+    actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    actions.add_parser("status", help="state, position, limits and machine settings")
+    jog = actions.add_parser("jog", help="relative move by DX DY DZ mm, blocking until done")
+    for axis in ("dx", "dy", "dz"):
+        jog.add_argument(axis, type=float, metavar=axis.upper(), help=f"{axis[1]} move, mm")
+    actions.add_parser("home", help="run the machine's homing cycle ($H)")
+    actions.add_parser("unlock", help="clear a stop or alarm ($X), reconnecting after a lost port")
+    actions.add_parser("stop", help="emergency stop: feed hold, soft reset; locked until unlock")
+    p.set_defaults(func=run)
+
+
+def _fmt(vec) -> str:
+    return "(" + ", ".join(f"{v:.3f}" for v in np.asarray(vec, dtype=float)) + ") mm"
+
+
+def _print_status(stage, spec: str) -> None:
+    limits = stage.limits
+    print(f"rig:      {spec}")
+    print(f"state:    {stage.state}")
+    print(f"position: {_fmt(stage.position_mm)}")
+    print(f"limits:   x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm")
+    info = getattr(stage, "info", None)
+    if callable(info):
+        for key, value in info().items():
+            print(f"{key}: {value}")
+
+
+def _open(spec: str, whole_rig: bool):
+    """(stage, closer): only the stage of a rig.toml where we can, else the whole rig."""
+    from tactile_studio.rig import open_rig
+
+    if spec.strip().endswith(".toml"):
+        from tactile_studio.rig.config import SimStageConfig, load_rig_config, open_stage
+
+        config = load_rig_config(spec.strip())
+        guarded = whole_rig and config.guard is not None
+        if not isinstance(config.stage, SimStageConfig) and not guarded:
+            stage = open_stage(config)
+            return stage, stage.close
+    rig = open_rig(spec)
+    return rig.stage, rig.close
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    stage, close = _open(args.rig, whole_rig=args.action == "jog")
+    try:
+        if args.action == "status":
+            _print_status(stage, args.rig)
+        elif args.action == "jog":
+            stage.move_by(args.dx, args.dy, args.dz)
+            print(f"at {_fmt(stage.position_mm)}")
+        elif args.action == "home":
+            try:
+                stage.home()
+            except NotImplementedError:
+                print("this stage has no homing cycle", file=sys.stderr)
+                return 2
+            print(f"homed; at {_fmt(stage.position_mm)}")
+        elif args.action == "unlock":
+            stage.unlock()
+            print(f"unlocked; state {stage.state}, at {_fmt(stage.position_mm)}")
+        elif args.action == "stop":
+            stage.stop()
+            print(f"stopped; state {stage.state} (run `tactile-studio stage --rig {args.rig} unlock` to move again)")
+    finally:
+        close()
+    return 0

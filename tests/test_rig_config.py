@@ -1,0 +1,171 @@
+"""rig.toml: validation that names the key, building rigs, and open_rig("rig.toml")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tactile_studio.errors import ConfigError, ContactLimitError, DeviceNotConnectedError, RigSpecError
+from tactile_studio.rig import Limits, open_rig
+from tactile_studio.rig import config as rig_config
+from tactile_studio.rig.camera import CameraConfig
+from tactile_studio.rig.config import SimFollowerSensor, SimSensorConfig, load_rig_config
+from tactile_studio.rig.grbl import GrblConfig, GrblStage
+from tactile_studio.rig.guard import GuardedStage
+from tests.fakes import FakeSimRig, make_video
+from tests.fakes.grbl_device import FakeGrbl
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "rig.example.toml"
+FAST_STAGE = 'boot_wait_s = 0.0\npoll_interval_s = 0.02\nfeed_mm_min = 6000.0\nconnect_timeout_s = 2.0\n'
+
+
+def write(tmp_path, text, name="rig.toml") -> str:
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.fixture
+def device(tmp_path):
+    with FakeGrbl(tmp_path / "ttyGRBL") as dev:
+        yield dev
+
+
+@pytest.fixture
+def fake_sim(monkeypatch):
+    opened = []
+
+    def open_sim(task, seed):
+        opened.append(FakeSimRig(task))
+        return opened[-1]
+
+    monkeypatch.setattr(rig_config, "_open_sim_rig", open_sim)
+    return opened
+
+
+def test_the_shipped_example_validates():
+    cfg = load_rig_config(EXAMPLE)
+    assert isinstance(cfg.stage, GrblConfig) and cfg.stage.port == "/dev/ttyUSB0"
+    assert cfg.stage.limits == Limits((-150.0, -50.0), (-150.0, -50.0), (-25.0, 0.0))
+    assert isinstance(cfg.sensor, CameraConfig) and cfg.sensor.device == 0
+    assert cfg.sensor.warp_size == (240, 320) and cfg.guard.max_deviation == 60.0
+    assert cfg.task == "ball"
+
+
+def test_minimal_file(tmp_path):
+    cfg = load_rig_config(write(tmp_path, '[stage]\nkind = "grbl"\nport = "COM3"\n[sensor]\nkind = "camera"\n'))
+    assert cfg.stage.limits is None and cfg.stage.baud == 115200 and cfg.guard is None
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ('[stage]\nkind = "grbl"\nport = "x"\nfeed = 3\n[sensor]\nkind = "camera"\n', "stage.feed"),
+        ('[stage]\nkind = "grbl"\nport = "x"\nfeed_mm_min = "fast"\n[sensor]\nkind = "camera"\n',
+         "stage.feed_mm_min"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[stage.limits]\nx_mm = [10, -10]\ny_mm = [0, 1]\nz_mm = [0, 1]\n'
+         '[sensor]\nkind = "camera"\n', "stage.limits.x_mm is inverted"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[stage.limits]\nx_mm = [0, 1]\n[sensor]\nkind = "camera"\n',
+         "y_mm, z_mm"),
+        ('[stage]\nkind = "grbl"\n[sensor]\nkind = "camera"\n', "stage.port is required"),
+        ('[stage]\nkind = "grbl"\nport = 3\n[sensor]\nkind = "camera"\n', "stage.port"),
+        ('[stage]\nkind = "marlin"\nport = "x"\n[sensor]\nkind = "camera"\n', "stage.kind"),
+        ('[stage]\nkind = "grbl"\nport = "x"\nbaud = 115200.5\n[sensor]\nkind = "camera"\n', "stage.baud"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[sensor]\nkind = "camera"\ndevice = true\n', "sensor.device"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[sensor]\nkind = "camera"\ncrop_fraction = 0.7\n', "crop_fraction"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[sensor]\nkind = "sim"\n', "task is required"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[sensor]\nkind = "camera"\n[guard]\nstep = 1\n', "guard.step"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n[sensor]\nkind = "camera"\n[guard]\nmax_deviation = -1\n',
+         "max_deviation"),
+        ('task = "cube"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n', "task must be one of"),
+        ('[stage]\nkind = "grbl"\nport = "x"\n', "[sensor] table is required"),
+        ('stages = 1\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n', "did you mean 'stage'"),
+        ('[stage\nkind = "sim"\n', "not valid TOML"),
+    ],
+)
+def test_invalid_files_name_the_key(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_rig_config(path)
+    assert key in str(info.value) and path in str(info.value)
+
+
+def test_open_rig_spec_routing(tmp_path):
+    with pytest.raises(RigSpecError, match="path/to/rig.toml"):
+        open_rig("gantry")
+    with pytest.raises(RigSpecError, match="does not exist"):
+        open_rig(str(tmp_path / "missing.toml"))
+    with pytest.raises(ConfigError, match="stage.port"):
+        open_rig(write(tmp_path, '[stage]\nkind = "grbl"\n[sensor]\nkind = "camera"\n'))
+
+
+def test_open_real_rig_from_toml(tmp_path, device):
+    video = make_video(tmp_path / "gel.avi")
+    path = write(tmp_path, f'task = "die"\n[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
+                           f'[sensor]\nkind = "camera"\ndevice = "{video}"\n[guard]\nmax_deviation = 250.0\n')
+    with open_rig(path) as rig:
+        assert rig.task == "die" and isinstance(rig.stage, GuardedStage) and rig.start_mm is None
+        assert isinstance(rig.stage.stage, GrblStage) and rig.sensor.native_size == (120, 160)
+        rig.stage.move_by(-1.0, 0.0, -0.5)
+        np.testing.assert_allclose(rig.stage.position_mm, [-1, 0, -0.5], atol=1e-3)
+    assert device.jogs_started >= 1
+
+
+def test_sensor_that_fails_to_open_closes_the_stage_and_moves_nothing(tmp_path, device):
+    path = write(tmp_path, f'[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
+                           f'[sensor]\nkind = "camera"\ndevice = 97\n')
+    with pytest.raises(DeviceNotConnectedError, match="did not open"):
+        open_rig(path)
+    assert device.jogs_started == 0
+    assert not [line for line in device.lines if line.startswith("$J")]
+
+
+def test_sim_sensor_follows_the_real_stage(tmp_path, device, fake_sim):
+    path = write(tmp_path, f'task = "stick"\n[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
+                           'start_mm = [-1.0, -1.0, -1.0]\n[sensor]\nkind = "sim"\noffset_mm = [2.0, 0.0, 1.0]\n')
+    cfg = load_rig_config(path)
+    assert cfg.sensor == SimSensorConfig(offset_mm=(2.0, 0.0, 1.0))
+    with open_rig(path) as rig:
+        sim = fake_sim[0]
+        assert isinstance(rig.sensor, SimFollowerSensor) and sim.task == "stick"
+        np.testing.assert_allclose(rig.start_mm, [-1, -1, -1])
+        rig.stage.move_by(-1.0, -30.0, -2.0)
+        frame = rig.sensor.read()
+        assert frame.shape == (60, 80, 3)
+        # real (-1, -30, -2) + offset (2, 0, 1) = (1, -30, -1), clipped to the sim box y >= -10
+        np.testing.assert_allclose(sim.stage.position_mm, [1.0, -10.0, -1.0])
+        assert rig.sensor.force_n() == pytest.approx(2.0)  # 1 mm into the fake sim gel
+    assert sim.closed
+
+
+def test_both_parts_sim_use_the_sim_rig_with_a_force_guard(tmp_path, fake_sim):
+    path = write(tmp_path, 'task = "ball"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n'
+                           '[guard]\nmax_deviation = 250.0\nmax_force_n = 1.0\nstep_mm = 0.1\n')
+    with open_rig(path) as rig:
+        assert rig is fake_sim[0] and isinstance(rig.stage, GuardedStage)
+        with pytest.raises(ContactLimitError, match="force"):
+            rig.stage.move_by(0.0, 0.0, -3.0)
+        assert -0.6 <= rig.stage.position_mm[2] <= -0.5 + 1e-9
+
+
+def test_real_sim_rig_follower_when_available(tmp_path, device):
+    pytest.importorskip("tactile_studio.rig.sim.rig")
+    try:
+        probe = open_rig("sim:ball")
+    except Exception as exc:  # the simulator is being written alongside this work
+        pytest.skip(f"sim:ball does not open yet: {exc}")
+    probe.close()
+    path = write(tmp_path, f'task = "ball"\n[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
+                           '[sensor]\nkind = "sim"\n')
+    with open_rig(path) as rig:
+        frame = rig.sensor.read()
+        assert frame.dtype == np.uint8 and frame.shape == (*rig.sensor.native_size, 3)
+
+
+def test_the_guide_shows_the_shipped_example():
+    guide = (EXAMPLE.parent / "real-rig.md").read_text()
+    block = guide.split("```toml\n", 1)[1].split("```", 1)[0]
+    assert block == EXAMPLE.read_text()
+    assert rig_config.parse_rig_config(rig_config.tomllib.loads(block), path="real-rig.md").task == "ball"
