@@ -14,15 +14,20 @@ import sys
 from tactile_studio import __version__
 from tactile_studio.errors import TactileStudioError
 
-COMMANDS = ("snapshot", "bench_rig", "stage", "collect")
+COMMANDS = ("studio", "snapshot", "bench_rig", "stage", "collect", "train", "mpc", "bench")
+STUDIO_PREFIX = "studio_"  # the top-level studio options, kept apart from the commands' own --rig
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tactile_studio.commands import studio
+
     parser = argparse.ArgumentParser(
         prog="tactile-studio",
-        description="Touch-based control with deep predictive models (deep tactile MPC).",
+        description="Touch-based control with deep predictive models (deep tactile MPC). "
+        "Without a command, starts the browser studio (the options below are the studio's).",
     )
     parser.add_argument("--version", action="version", version=f"tactile-studio {__version__}")
+    studio.add_options(parser, prefix=STUDIO_PREFIX)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
         importlib.import_module(f"tactile_studio.commands.{name}").register(sub)
@@ -32,11 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        print("\nThe browser studio is not built yet; try `tactile-studio snapshot --rig sim:ball --out ball.png`.")
-        return 0
     try:
+        if args.command is None:  # the bare command starts the studio
+            from tactile_studio.commands import studio
+
+            return int(studio.run(args, prefix=STUDIO_PREFIX) or 0)
         return int(args.func(args) or 0)
     except TactileStudioError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -9,7 +9,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "tactile_studio"
 ALLOWED = {
     "rig": set(),
     "data": {"rig"},
-    "model": set(),
+    "model": {"data"},  # only train.py / evaluate.py read data; the networks are torch-only (below)
     "control": {"model", "rig"},
     "bench": {"control", "model", "data", "rig"},
     "studio": {"bench", "control", "model", "data", "rig"},
@@ -39,10 +39,17 @@ def test_imports_point_one_way():
         if not folder.exists():
             continue
         for path in folder.rglob("*.py"):
-            for target in imported_packages(path) - allowed - {package, "errors", "__init__"}:
+            for target in imported_packages(path) - allowed - {package, "errors", "fileio", "__init__"}:
                 if target in ALLOWED:
                     bad.append(f"{path.relative_to(PACKAGE)} imports tactile_studio.{target}")
     assert not bad, "\n".join(bad)
+
+
+def test_the_networks_import_torch_and_nothing_else_of_ours():
+    for name in ("predictor.py", "layers.py"):
+        path = PACKAGE / "model" / name
+        if path.exists():
+            assert imported_packages(path) <= {"model"}, f"model/{name} must stay torch-only"
 
 
 def test_no_ui_in_drivers_and_jobs():

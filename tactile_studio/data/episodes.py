@@ -32,8 +32,6 @@ truth_stick_deg     float32  (T+1, 2)              deg   stick deflection (stick
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio.errors import RecordingError
+from tactile_studio.fileio import atomic_write_bytes
 
 FORMAT_VERSION = 1
 META_NAME = "meta.json"
@@ -122,37 +121,6 @@ class DatasetMeta:
                        episodes=int(data.get("episodes", 0)), extra=dict(data.get("extra", {})))
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"{source}: malformed manifest ({exc!r}); expected the keys of DatasetMeta") from None
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, write) -> None:
-    """Write a file via ``write(fileobj)`` to a temporary name, fsync, then rename over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
 
 
 def write_meta(root: Path, meta: DatasetMeta) -> None:

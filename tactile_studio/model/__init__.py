@@ -1,0 +1,1 @@
+"""Action-conditioned tactile video prediction (the paper's deep predictive model)."""

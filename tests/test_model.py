@@ -1,0 +1,131 @@
+"""The predictor and its training: shapes, learning, checkpoints, errors, DDP."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from tactile_studio.data.collect import CollectConfig, collect
+from tactile_studio.errors import ConfigError, RecordingError
+from tactile_studio.model.checkpoint import BUNDLED, bundled_model_path, load_predictor, save_checkpoint
+from tactile_studio.model.predictor import CONFIGS, TactilePredictor, config_for
+from tactile_studio.model.train import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def ball_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ball")
+    collect("sim:ball", root, CollectConfig(episodes=8, seed=0))
+    return root
+
+
+@pytest.mark.parametrize("name", ["tiny", "fast", "paper"])
+def test_every_config_builds_and_predicts_batched(name):
+    model = TactilePredictor(config_for(name, context=2)).eval()
+    context = torch.rand(3, 2, 3, 48, 64)
+    actions = torch.randn(3, 1 + 4, 3)
+    with torch.no_grad():
+        out = model.predict(context, actions)
+    h, w = model.model_size
+    assert out.shape == (3, 4, 3, h, w)
+    assert 0.0 <= float(out.min()) and float(out.max()) <= 1.0
+
+
+def test_one_context_encoding_serves_many_samples_and_matches_the_batched_call():
+    model = TactilePredictor(config_for("tiny", context=2)).eval()
+    context = torch.rand(1, 2, 3, 48, 64)
+    past = torch.randn(1, 1, 3)
+    future = torch.randn(5, 6, 3)
+    with torch.no_grad():
+        shared = model.rollout(model.encode_context(context, past), future)
+        batched = model.predict(context.expand(5, -1, -1, -1, -1), torch.cat([past.expand(5, -1, -1), future], dim=1))
+    assert shared.shape == (5, 6, 3, 24, 32)
+    assert torch.allclose(shared, batched, atol=1e-5)
+
+
+def test_wrong_number_of_context_frames_is_refused():
+    model = TactilePredictor(config_for("tiny", context=3))
+    with pytest.raises(ValueError, match="3 context frames"):
+        model.predict(torch.rand(1, 2, 3, 48, 64), torch.randn(1, 5, 3))
+
+
+def test_a_few_training_steps_lower_the_loss(ball_data, tmp_path):
+    first = train(ball_data, tmp_path / "a", TrainConfig(config="tiny", steps=3, val_every=3, batch_size=8))
+    more = train(ball_data, tmp_path / "b", TrainConfig(config="tiny", steps=120, val_every=40, batch_size=8, lr=3e-3))
+    assert more.history[-1][2] < 0.9 * first.history[-1][2]  # held-out loss
+    assert more.history[-1][1] < 0.9 * first.history[-1][1]  # training loss
+
+
+def test_save_resume_and_load_round_trip(ball_data, tmp_path):
+    out = tmp_path / "m"
+    cfg = TrainConfig(config="tiny", steps=20, val_every=10, batch_size=4)
+    train(ball_data, out, cfg)
+    with pytest.raises(ConfigError, match="--resume"):
+        train(ball_data, out, cfg)
+    resumed = train(ball_data, out, TrainConfig(config="tiny", steps=30, val_every=10, batch_size=4), resume=True)
+    assert resumed.step == 30 and [h[0] for h in resumed.history] == [10, 20, 30]
+    model = load_predictor(out, task="ball", image_size=(48, 64))
+    assert model.task == "ball" and model.context_frames == 2
+    assert not model.training
+    saved = tmp_path / "again.pt"
+    save_checkpoint(saved, model, half=True)
+    again = load_predictor(saved)
+    x, a = torch.rand(1, 2, 3, 48, 64), torch.randn(1, 4, 3)
+    with torch.no_grad():
+        assert torch.allclose(model.predict(x, a), again.predict(x, a), atol=2e-2)
+
+
+def test_corrupt_and_mismatched_checkpoints_are_clear_errors(ball_data, tmp_path):
+    out = tmp_path / "m"
+    train(ball_data, out, TrainConfig(config="tiny", steps=2, val_every=2, batch_size=4))
+    path = out / "model.pt"
+    with pytest.raises(ConfigError, match="trained on the 'ball' task"):
+        load_predictor(path, task="die")
+    with pytest.raises(ConfigError, match="takes \\(48, 64\\) images"):
+        load_predictor(path, image_size=(96, 128))
+    data = path.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 3])
+    with pytest.raises(RecordingError, match="cut.pt: not a readable checkpoint"):
+        load_predictor(tmp_path / "cut.pt")
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(RecordingError, match="not a tactile-studio predictor"):
+        load_predictor(tmp_path / "other.pt")
+    with pytest.raises(RecordingError, match="no such checkpoint"):
+        load_predictor(tmp_path / "missing.pt")
+    with pytest.raises(ConfigError, match="bundled models"):
+        bundled_model_path("marble")
+
+
+def test_shipped_configs_all_load():
+    for name in CONFIGS:
+        assert config_for(name).name == name
+    with pytest.raises(ValueError, match="choose one of"):
+        config_for("huge")
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_bundled_models_load_and_predict(name):
+    path = bundled_model_path(name)
+    if not path.exists():
+        pytest.skip(f"{path} not built yet")
+    model = load_predictor(name, task=name)
+    c = model.context_frames
+    with torch.no_grad():
+        out = model.predict(torch.rand(2, c, 3, 48, 64), torch.zeros(2, c - 1 + 15, 3))
+    assert out.shape == (2, 15, 3, *model.model_size)
+
+
+def test_ddp_with_two_cpu_processes_runs_a_few_steps(ball_data, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+         "-m", "tactile_studio.cli", "train", "--data", str(ball_data), "--out", str(out), "--config", "tiny",
+         "--steps", "6", "--val-every", "3", "--batch-size", "4", "--device", "cpu"],
+        capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    model = load_predictor(out)
+    assert model.task == "ball"
+    assert (out / "strip.png").exists()
