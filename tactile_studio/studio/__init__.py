@@ -1,0 +1,17 @@
+"""The browser studio (viser): live sensor, stage 3D, jog, goals, jobs, review.
+
+One module per panel, sharing state only through :class:`~tactile_studio.studio.state.StudioState`:
+
+- ``app.py``      builds the server and the panels, runs the render thread, checks host and port
+- ``state.py``    the shared state: the rig, the hardware lock, the motion worker, events, notifications
+- ``live.py``     the live sensor frame, the model image, contact level, difference view + centroid
+- ``stage3d.py``  the CNC stage and the task's object in the 3D scene, the travel box, a drag gizmo
+- ``jog.py``      STOP / Unlock, jog buttons and step sizes, go-to, home, position readout
+- ``goals.py``    the goal store on disk and the goals panel (capture, gallery, rename, delete, upload)
+- ``jobs.py``     the job runner (one job at a time) and the jobs panel (collect, train, MPC, film strip)
+- ``job_defs.py`` one function per job: collection today; training and MPC wired there later
+- ``review.py``   past runs and dataset episodes, browsed as film strips
+- ``strips.py``   film-strip images (goal | current | predicted) as uint8 arrays
+
+Nothing outside this package imports it except the CLI command that starts it.
+"""

@@ -1,0 +1,312 @@
+"""Jobs: the :class:`JobRunner` (one job at a time, in a worker thread) and the Jobs panel.
+
+A job is a plain function ``run(progress, cancel) -> result``: ``progress(dict)`` reports
+(see :mod:`tactile_studio.studio.job_defs` for the keys) and ``cancel`` is a
+``threading.Event`` the job checks. The runner owns the thread and the states::
+
+    idle --submit--> running --cancel()--> cancelling --> cancelled
+                        |--> done                  (returned normally)
+                        '--> failed                (raised; the reason becomes a notification)
+
+A job that drives the studio's stage (``uses_hardware``) holds the studio's hardware lock
+for its whole run, so jog clicks are refused meanwhile.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+
+from tactile_studio.errors import TactileStudioError
+from tactile_studio.rig import SIM_SPECS
+from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
+
+log = logging.getLogger(__name__)
+
+RUNNING_STATES = ("running", "cancelling")
+
+
+class JobBusyError(TactileStudioError, RuntimeError):
+    """A job is already running; cancel it or wait."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """A unit of long work: ``run(progress, cancel) -> result``."""
+
+    name: str
+    run: Callable[[Callable[[dict], None], threading.Event], Any]
+    uses_hardware: bool = False  # drives the studio's stage: holds the hardware lock while it runs
+    kind: str = "job"  # collect | train | mpc | centroid: lets panels react to the kind that finished
+
+
+@dataclass(frozen=True)
+class JobStatus:
+    """A snapshot of the runner, safe to hand to any thread."""
+
+    state: str = "idle"  # idle | running | cancelling | done | cancelled | failed
+    name: str | None = None
+    kind: str | None = None
+    progress: dict = field(default_factory=dict)
+    result: Any = None
+    error: str | None = None
+    started_s: float | None = None
+    finished_s: float | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.state in RUNNING_STATES
+
+
+class JobRunner:
+    """Runs one job at a time in a worker thread and tells subscribers about every change.
+
+    Args:
+        hardware: the studio's hardware lock, taken for jobs with ``uses_hardware``.
+        hardware_timeout_s: how long a hardware job waits for a jog in flight to finish.
+    """
+
+    def __init__(self, hardware: HardwareLock | None = None, *, hardware_timeout_s: float = 2.0):
+        self.hardware = hardware
+        self.hardware_timeout_s = hardware_timeout_s
+        self._lock = threading.Lock()
+        self._status = JobStatus()
+        self._cancel = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._listeners: list[Callable[[JobStatus], None]] = []
+
+    @property
+    def status(self) -> JobStatus:
+        return self._status
+
+    def subscribe(self, fn: Callable[[JobStatus], None]) -> None:
+        """Call ``fn(status)`` after every change (from the worker thread or the caller's)."""
+        self._listeners.append(fn)
+
+    def submit(self, job: Job) -> None:
+        """Start ``job`` now, or raise JobBusyError / HardwareBusyError without starting it."""
+        with self._lock:
+            if self._status.running:
+                raise JobBusyError(f"{self._status.name!r} is running; cancel it or wait for it to finish")
+            if job.uses_hardware and self.hardware is not None:
+                if not self.hardware.acquire(job.name, self.hardware_timeout_s):
+                    raise HardwareBusyError(f"the stage is in use by {self.hardware.owner}; try again when it stops")
+            self._cancel = threading.Event()
+            self._status = JobStatus(state="running", name=job.name, kind=job.kind, started_s=time.time())
+            self._thread = threading.Thread(target=self._run, args=(job, self._cancel), name=f"job-{job.kind}",
+                                            daemon=True)
+            self._thread.start()
+        self._publish()
+
+    def cancel(self) -> bool:
+        """Ask the running job to stop; True if there was one."""
+        with self._lock:
+            if self._status.state != "running":
+                return False
+            self._cancel.set()
+            self._status = replace(self._status, state="cancelling")
+        self._publish()
+        return True
+
+    def wait(self, timeout_s: float | None = None) -> JobStatus:
+        """Block until the current job ends (or the timeout passes); returns the status."""
+        thread = self._thread
+        if thread is not None:
+            thread.join(timeout_s)
+        return self._status
+
+    def _progress(self, info: dict) -> None:
+        with self._lock:
+            if not self._status.running:
+                return
+            self._status = replace(self._status, progress=dict(info))
+        self._publish()
+
+    def _run(self, job: Job, cancel: threading.Event) -> None:
+        result, error = None, None
+        try:
+            result = job.run(self._progress, cancel)
+        except BaseException as exc:  # every failure becomes a status, never a dead thread
+            if not cancel.is_set():
+                log.exception("job %s failed", job.name)
+            error = f"{exc.__class__.__name__}: {exc}" if not isinstance(exc, TactileStudioError) else str(exc)
+        finally:
+            if job.uses_hardware and self.hardware is not None:
+                self.hardware.release(job.name)
+        state = "cancelled" if cancel.is_set() else ("failed" if error else "done")
+        with self._lock:
+            self._status = replace(self._status, state=state, result=result, error=error, finished_s=time.time())
+        self._publish()
+
+    def _publish(self) -> None:
+        status = self._status
+        for fn in list(self._listeners):
+            try:
+                fn(status)
+            except Exception:
+                log.exception("job listener failed")
+
+
+def format_eta(eta_s: float | None) -> str:
+    if eta_s is None or not np.isfinite(eta_s):
+        return "ETA --"
+    eta = int(round(eta_s))
+    return f"ETA {eta // 60}:{eta % 60:02d}" if eta >= 60 else f"ETA {eta} s"
+
+
+def status_line(status: JobStatus) -> str:
+    """The one-line markdown the panel shows for a status."""
+    if status.state == "idle":
+        return "**Job:** idle"
+    text = status.progress.get("text", "")
+    if status.running:
+        eta = format_eta(status.progress.get("eta_s"))
+        return f"**Job:** {status.name}: {status.state}; {text} {eta}".rstrip()
+    tail = f"; {status.error}" if status.error else (f"; {text}" if text else "")
+    return f"**Job:** {status.name}: {status.state}{tail}"
+
+
+class JobsPanel:
+    """The Jobs tab: launch collection / training / MPC, watch progress, cancel."""
+
+    def __init__(self, gui, state: StudioState, runner: JobRunner):
+        from tactile_studio.studio import job_defs
+
+        self._defs = job_defs
+        self.state = state
+        self.runner = runner
+        self.status_md = gui.add_markdown(status_line(runner.status))
+        self.bar = gui.add_progress_bar(0.0, animated=False)
+        self.cancel_button = gui.add_button("Cancel job", disabled=True, icon="player-stop")
+        self.cancel_button.on_click(lambda _: self.runner.cancel())
+
+        with gui.add_folder("Collect data"):
+            specs = list(SIM_SPECS) if state.is_simulated else [state.spec]
+            self.collect_rig = gui.add_dropdown("Task", specs, initial_value=state.spec if state.spec in specs else specs[0],
+                                                hint="simulated rigs collect in their own world; hardware uses the studio's rig")
+            self.collect_episodes = gui.add_number("Episodes", 20, min=1, max=100000, step=1)
+            self.collect_name = gui.add_text("Dataset", "", hint="folder under datasets/; empty: <task>-<date>-<time>")
+            self.collect_button = gui.add_button("Start collection", icon="player-play")
+            self.collect_button.on_click(lambda _: self._start_collect())
+
+        with gui.add_folder("Train model", expand_by_default=False):
+            self.train_data = gui.add_dropdown("Train on", self._datasets() or ["(no datasets)"])
+            state.on("datasets", lambda _: self._refresh_datasets())
+            self.train_steps = gui.add_number("Steps", 20000, min=1, step=1)
+            why = job_defs.train_unavailable()
+            self.train_button = gui.add_button("Train", disabled=why is not None, hint=why, icon="brain")
+            self.train_button.on_click(lambda _: self._start(self._train_job))
+            gui.add_markdown(f"<small>Train: {why}</small>" if why else "")
+
+        with gui.add_folder("Run toward the active goal"):
+            self.mpc_steps = gui.add_number("Steps", 20, min=1, step=1)
+            self.cem_samples = gui.add_number("CEM samples", 200, min=8, step=1)
+            self.cem_iters = gui.add_number("CEM iterations", 3, min=1, step=1)
+            why_mpc, why_centroid = job_defs.mpc_unavailable(), job_defs.centroid_unavailable()
+            self.mpc_button = gui.add_button("Run MPC", disabled=why_mpc is not None, hint=why_mpc, icon="target")
+            self.mpc_button.on_click(lambda _: self._start(self._mpc_job))
+            self.centroid_button = gui.add_button("Centroid baseline", disabled=why_centroid is not None,
+                                                  hint=why_centroid, icon="focus-centered")
+            self.centroid_button.on_click(lambda _: self._start(self._centroid_job))
+            hints = [f"Run MPC: {why_mpc}" if why_mpc else "", f"Centroid: {why_centroid}" if why_centroid else ""]
+            gui.add_markdown("<small>" + "<br/>".join(h for h in hints if h) + "</small>" if any(hints) else "")
+
+        with gui.add_folder("Film strip (live)"):
+            self.strip_md = gui.add_markdown("goal | current | predicted frames appear here during a run")
+            self.strip = gui.add_image(np.full((48, 64 * 3, 3), 40, np.uint8), format="png", visible=False)
+            from viser import uplot
+
+            self.plot = gui.add_uplot((np.zeros(2), np.zeros(2)), (uplot.Series(label="step"),
+                                      uplot.Series(label="value", stroke="#e8590c", width=2)),
+                                      title="", aspect=2.0, visible=False)
+        runner.subscribe(self._on_status)
+
+    # -- launching (GUI callbacks: build the job, post it, return) -----------------------
+    def _start(self, make: Callable[[], Any]) -> None:
+        try:
+            self.runner.submit(make())
+        except NotImplementedError as exc:
+            self.state.notify("Not wired yet", str(exc), "warning")
+        except TactileStudioError as exc:
+            self.state.notify("Cannot start", str(exc), "warning")
+
+    def _start_collect(self) -> None:
+        self._start(self._collect_job)
+
+    def _collect_job(self):
+        spec = self.collect_rig.value
+        name = self.collect_name.value.strip() or f"{spec.split(':')[-1].replace('.toml', '')}-" \
+                                                  f"{datetime.now():%Y%m%d-%H%M%S}"
+        if "/" in name or name.startswith("."):
+            raise TactileStudioError(f"dataset name {name!r} must be a plain folder name")
+        hardware = not self.state.is_simulated
+        return self._defs.make_collect_job(spec, self.state.datasets_dir / name, int(self.collect_episodes.value),
+                                           lend_rig=self.state.lend_rig if hardware else None)
+
+    def _datasets(self) -> list[str]:
+        folder = self.state.datasets_dir
+        return sorted(p.name for p in folder.iterdir() if (p / "meta.json").is_file()) if folder.is_dir() else []
+
+    def _refresh_datasets(self) -> None:
+        names = self._datasets() or ["(no datasets)"]
+        self.train_data.options = names
+        if self.train_data.value not in names:
+            self.train_data.value = names[0]
+
+    def _train_job(self):
+        name = self.train_data.value
+        if name not in self._datasets():
+            raise TactileStudioError("no dataset to train on: collect one first")
+        return self._defs.make_train_job(self.state.datasets_dir / name, self.state.models_dir / name,
+                                         steps=int(self.train_steps.value))
+
+    def _goal_path(self):
+        if self.state.active_goal is None:
+            raise TactileStudioError("no active goal: capture or select one in the Goals tab")
+        return self.state.goals_dir / f"{self.state.active_goal}.png"
+
+    def _mpc_job(self):
+        return self._defs.make_mpc_job(self.state.rig, self._goal_path(), self.state.models_dir, steps=int(self.mpc_steps.value),
+                                       cem_samples=int(self.cem_samples.value), cem_iters=int(self.cem_iters.value),
+                                       run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
+
+    def _centroid_job(self):
+        return self._defs.make_centroid_job(self.state.rig, self._goal_path(), steps=int(self.mpc_steps.value),
+                                            run_dir=self.state.runs_dir / f"centroid-{datetime.now():%Y%m%d-%H%M%S}")
+
+    # -- showing (runner thread) ---------------------------------------------------------
+    def _on_status(self, status: JobStatus) -> None:
+        self.status_md.content = status_line(status)
+        fraction = float(status.progress.get("fraction", 0.0) or 0.0)
+        self.bar.value = 100.0 * min(1.0, max(0.0, fraction))
+        self.bar.animated = status.running
+        self.bar.color = {"failed": "red", "cancelled": "yellow", "done": "green"}.get(status.state)
+        self.cancel_button.disabled = status.state != "running"
+        self.collect_button.disabled = status.running
+        strip = status.progress.get("strip")
+        if strip is not None:
+            self.strip.image = strip
+            self.strip.visible = True
+            self.strip_md.content = f"{status.name}: {status.progress.get('text', '')}"
+        plot = status.progress.get("plot")
+        if plot is not None and len(plot.get("x", ())) >= 2:
+            self.plot.data = (np.asarray(plot["x"], float), np.asarray(plot["y"], float))
+            self.plot.title = plot.get("title", "")
+            self.plot.visible = True
+        if status.running:
+            return
+        if status.state == "failed":
+            self.state.notify(f"{status.name} failed", status.error or "unknown error", "error")
+        elif status.state == "cancelled":
+            self.state.notify(f"{status.name} cancelled", status.progress.get("text", "stopped"), "warning")
+        elif status.state == "done":
+            self.state.notify(f"{status.name} done", status.progress.get("text", ""), "success")
+        if status.kind == "collect":
+            self.state.emit("datasets", status.result)

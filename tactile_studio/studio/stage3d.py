@@ -1,0 +1,132 @@
+"""Stage 3D: the CNC stage (base, gantry, x carriage, z carriage with the sensor) and the
+task's object in the viser scene, moving live with the stage; the travel box; a gizmo,
+limited to the travel box, to drag the sensor to a target.
+
+The scene is in centimetres (``SCALE`` per mm) so that viser's default camera and grid
+suit a bench-top machine. Machine coordinates are the simulator's: table at z = 0, +z up,
+the stage position is the centre of the undeformed gel surface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tactile_studio.rig import Limits
+from tactile_studio.studio.state import Sample, StudioState
+
+SCALE = 0.1  # scene units per mm (scene in cm)
+BEAM_Z_MM = 95.0  # height of the gantry beam's centre
+BEAM_Y_MM = 26.0  # the beam runs behind the sensor
+POST_X_MM = 75.0
+SENSOR_BODY_MM = (36.0, 28.0, 30.0)  # the sensor housing above the gel, x y z
+GEL_MM = (32.0, 24.0)  # the gel pad (the camera's field of view)
+MIN_MOVE_MM = 0.005  # the scene is updated only when something moved at least this much
+
+
+def box_edges(limits: Limits) -> np.ndarray:
+    """(12, 2, 3) line segments of the travel box, mm."""
+    lo, hi = limits.lower, limits.upper
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+    return np.stack([[corners[a], corners[b]] for a, b in edges])
+
+
+def _mm(v) -> tuple[float, float, float]:
+    x, y, z = (float(c) * SCALE for c in v)
+    return (x, y, z)
+
+
+class Stage3D:
+    """The machine in the 3D scene; :meth:`update` runs in the render thread."""
+
+    def __init__(self, scene, state: StudioState, initial_camera=None):
+        self.state = state
+        self.scene = scene
+        limits = state.limits
+        scene.set_up_direction("+z")
+        scene.add_grid("/grid", width=30.0, height=30.0, cell_size=1.0, section_size=5.0, position=(0, 0, -0.81))
+        scene.add_box("/base", color=(88, 92, 100), dimensions=_mm((180, 160, 8)), position=_mm((0, 0, -4.05)))
+        self._add_object(state.task)
+        # gantry: moves in y; carries the beam and the two posts
+        self.gantry = scene.add_frame("/gantry", show_axes=False)
+        for side in (-1, 1):
+            scene.add_box(f"/gantry/post{side:+d}", color=(150, 155, 165),
+                          dimensions=_mm((12, 16, BEAM_Z_MM + 8)),
+                          position=_mm((side * POST_X_MM, BEAM_Y_MM, (BEAM_Z_MM + 8) / 2)))
+        scene.add_box("/gantry/beam", color=(170, 175, 185), dimensions=_mm((2 * POST_X_MM + 12, 16, 14)),
+                      position=_mm((0, BEAM_Y_MM, BEAM_Z_MM)))
+        # x carriage: rides the beam; z carriage: slides down to the sensor
+        self.xcar = scene.add_frame("/gantry/xcar", show_axes=False)
+        scene.add_box("/gantry/xcar/plate", color=(230, 120, 40), dimensions=_mm((34, 8, 40)),
+                      position=_mm((0, BEAM_Y_MM - 12, BEAM_Z_MM)))
+        self.zcar = scene.add_frame("/gantry/xcar/zcar", show_axes=False)
+        scene.add_box("/gantry/xcar/zcar/rail", color=(200, 200, 205), dimensions=_mm((10, 8, 90)),
+                      position=_mm((0, BEAM_Y_MM - 18, SENSOR_BODY_MM[2] + 45)))
+        scene.add_box("/gantry/xcar/zcar/arm", color=(200, 200, 205), dimensions=_mm((10, 18, 8)),
+                      position=_mm((0, BEAM_Y_MM - 27, SENSOR_BODY_MM[2] + 4)))
+        scene.add_box("/gantry/xcar/zcar/body", color=(45, 48, 55), dimensions=_mm(SENSOR_BODY_MM),
+                      position=_mm((0, 0, 2 + SENSOR_BODY_MM[2] / 2)), opacity=0.45)  # see the object under it
+        scene.add_box("/gantry/xcar/zcar/gel", color=(235, 215, 170), dimensions=_mm((*GEL_MM, 2)),
+                      position=_mm((0, 0, 1)), opacity=0.6)
+        scene.add_line_segments("/travel", box_edges(limits) * SCALE, (40, 160, 255), thickness=0.03)
+        # drag target: limited to the travel box; a drag ends in a go-to
+        self._dragging = False
+        self.gizmo = scene.add_transform_controls(
+            "/target", scale=2.0, disable_rotations=True, depth_test=False,
+            translation_limits=tuple((lo * SCALE, hi * SCALE) for lo, hi in (limits.x_mm, limits.y_mm, limits.z_mm)),
+            position=_mm(state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3))))
+        self.gizmo.on_update(self._on_gizmo)
+        if initial_camera is not None:
+            initial_camera.position = (13.0, -17.0, 10.0)
+            initial_camera.look_at = (0.0, 0.0, 3.0)
+        self._shown_mm: np.ndarray | None = None
+        self._object_shown: np.ndarray | None = None
+
+    def _add_object(self, task: str | None) -> None:
+        s = self.scene
+        self.object = s.add_frame("/object", show_axes=False)
+        if task == "ball":
+            s.add_cylinder("/bowl", radius=30 * SCALE, height=0.6 * SCALE, color=(120, 125, 135),
+                           position=(0, 0, -0.3 * SCALE))
+            s.add_icosphere("/object/ball", radius=3.5 * SCALE, color=(200, 205, 215), subdivisions=3)
+        elif task == "stick":
+            s.add_cylinder("/object/cap", radius=6 * SCALE, height=3 * SCALE, color=(60, 60, 66),
+                           position=(0, 0, -1.5 * SCALE))
+            s.add_cylinder("/object/shaft", radius=1.6 * SCALE, height=10 * SCALE, color=(90, 90, 96),
+                           position=(0, 0, -8 * SCALE))
+            s.add_box("/stick_base", color=(70, 70, 75), dimensions=_mm((24, 24, 4)), position=_mm((0, 0, 2)))
+        elif task == "die":
+            import trimesh
+
+            mesh = trimesh.creation.icosahedron()
+            mesh.apply_scale(9.0 * SCALE)  # circumradius 9 mm: 18 mm across the vertices
+            mesh.visual.face_colors = (235, 235, 225, 255)
+            s.add_mesh_trimesh("/object/die", mesh)
+
+    def _on_gizmo(self, event) -> None:
+        if event.phase == "start":
+            self._dragging = True
+        elif event.phase == "end":
+            self._drag_end()
+
+    def _drag_end(self) -> None:
+        self._dragging = False
+        target_mm = self.state.limits.clip(np.asarray(self.gizmo.position, dtype=float) / SCALE)
+        self.state.post_move_to(target_mm)
+
+    def update(self, sample: Sample) -> None:
+        pos = sample.position_mm
+        if pos is not None and (self._shown_mm is None or np.abs(pos - self._shown_mm).max() > MIN_MOVE_MM):
+            self._shown_mm = np.array(pos, dtype=float)
+            x, y, z = self._shown_mm
+            self.gantry.position = _mm((0, y, 0))
+            self.xcar.position = _mm((x, 0, 0))
+            self.zcar.position = _mm((0, 0, z))
+            if not self._dragging:
+                self.gizmo.position = _mm(pos)
+        if sample.object_pos_mm is not None:
+            pose = np.concatenate([sample.object_pos_mm, sample.object_quat])
+            if self._object_shown is None or np.abs(pose - self._object_shown).max() > 1e-3:
+                self._object_shown = pose
+                self.object.position = _mm(sample.object_pos_mm)
+                self.object.wxyz = tuple(float(q) for q in sample.object_quat)

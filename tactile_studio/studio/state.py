@@ -1,0 +1,298 @@
+"""The studio's shared state: what panels know of each other, and the one lock on the hardware.
+
+Panels never call each other. They read and change a :class:`StudioState`: the rig (and
+whether a job has borrowed it), the :class:`HardwareLock` that lets one driver move the
+stage at a time, a motion worker that runs stage commands off the GUI threads, a tiny
+event bus (``on`` / ``emit``) and notifications.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tactile_studio.errors import TactileStudioError
+from tactile_studio.rig import Rig, open_rig
+
+log = logging.getLogger(__name__)
+
+JOG_OWNER = "jog"
+MAX_PENDING_MOVES = 3  # clicks beyond this while the stage is busy are dropped, not queued up
+
+
+class HardwareBusyError(TactileStudioError, RuntimeError):
+    """Someone else (a job, or the jog panel) is driving the stage right now."""
+
+
+class HardwareLock:
+    """One owner of the stage at a time: ``"jog"`` for manual motion, or a job's name.
+
+    A plain lock would do for mutual exclusion; the owner's name is what lets a refused
+    click say *who* has the machine.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._owner: str | None = None
+
+    @property
+    def owner(self) -> str | None:
+        return self._owner
+
+    def acquire(self, owner: str, timeout_s: float = 0.0) -> bool:
+        ok = self._lock.acquire(timeout=timeout_s) if timeout_s > 0 else self._lock.acquire(blocking=False)
+        if ok:
+            self._owner = owner
+        return ok
+
+    def release(self, owner: str) -> None:
+        if self._owner != owner:
+            raise RuntimeError(f"{owner!r} released the hardware lock held by {self._owner!r}")
+        self._owner = None
+        self._lock.release()
+
+    @contextlib.contextmanager
+    def hold(self, owner: str, timeout_s: float = 0.0) -> Iterator[None]:
+        """Hold the lock for a block, or raise HardwareBusyError naming the current owner."""
+        if not self.acquire(owner, timeout_s):
+            raise HardwareBusyError(f"the stage is in use by {self._owner or 'another driver'}; wait or press STOP")
+        try:
+            yield
+        finally:
+            self.release(owner)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """What the render thread draws: one consistent look at the rig."""
+
+    frame: np.ndarray | None  # RGB uint8 (H, W, 3) native, None while a job has borrowed the rig
+    background: np.ndarray | None  # RGB uint8 (H, W, 3) no-contact frame
+    position_mm: np.ndarray | None  # (3,)
+    stage_state: str  # idle | moving | locked | fault | lent
+    force_n: float | None  # load cell where the rig has one
+    object_pos_mm: np.ndarray | None = None  # simulator ground truth, for the 3D view only
+    object_quat: np.ndarray | None = None  # (4,) w, x, y, z
+    time_s: float = 0.0
+
+
+class StudioState:
+    """Everything the panels share.
+
+    Args:
+        rig: the open rig the studio drives (the studio closes it).
+        workspace: the recordings folder: ``goals/``, ``datasets/``, ``models/``, ``runs/``.
+        cancel_jobs: called by :meth:`emergency_stop` to cancel whatever job is running.
+    """
+
+    def __init__(self, rig: Rig, workspace: Path, *, cancel_jobs: Callable[[], object] | None = None):
+        self.spec = rig.spec
+        self.task = rig.task
+        self.is_simulated = rig.is_simulated
+        self.limits = rig.stage.limits
+        self.start_mm = rig.start_mm
+        self.native_size: tuple[int, int] = tuple(rig.sensor.native_size)  # type: ignore[assignment]
+        self.workspace = Path(workspace)
+        for sub in ("goals", "datasets", "models", "runs"):
+            (self.workspace / sub).mkdir(parents=True, exist_ok=True)
+        self.hardware = HardwareLock()
+        self.cancel_jobs = cancel_jobs or (lambda: None)
+        self.active_goal: str | None = None
+        self._rig: Rig | None = rig
+        self._background = rig.sensor.background()
+        self._swap = threading.Lock()  # held while reading the rig and while swapping it out
+        self._stop_on_return = False
+        self._listeners: dict[str, list[Callable]] = defaultdict(list)
+        self._notify_sink: Callable[[str, str, str], None] | None = None
+        self._moves: queue.Queue = queue.Queue()
+        self._closed = threading.Event()
+        self._motion = threading.Thread(target=self._motion_loop, name="studio-motion", daemon=True)
+        self._motion.start()
+
+    # -- paths --------------------------------------------------------------------------
+    @property
+    def goals_dir(self) -> Path:
+        return self.workspace / "goals"
+
+    @property
+    def datasets_dir(self) -> Path:
+        return self.workspace / "datasets"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.workspace / "runs"
+
+    @property
+    def models_dir(self) -> Path:
+        return self.workspace / "models"
+
+    # -- events and notifications ----------------------------------------------------------
+    def on(self, topic: str, fn: Callable) -> None:
+        """Call ``fn(payload)`` whenever ``topic`` is emitted (topics: goals, active_goal, datasets, stopped)."""
+        self._listeners[topic].append(fn)
+
+    def emit(self, topic: str, payload=None) -> None:
+        for fn in list(self._listeners[topic]):
+            try:
+                fn(payload)
+            except Exception:  # one broken listener must not silence the others
+                log.exception("listener of %r failed", topic)
+
+    def set_notify_sink(self, sink: Callable[[str, str, str], None]) -> None:
+        self._notify_sink = sink
+
+    def notify(self, title: str, body: str, level: str = "info") -> None:
+        """Show a notification in every browser (level: info, success, warning, error)."""
+        (log.warning if level in ("warning", "error") else log.info)("%s: %s", title, body)
+        if self._notify_sink is not None:
+            self._notify_sink(title, body, level)
+
+    def set_active_goal(self, name: str | None) -> None:
+        self.active_goal = name
+        self.emit("active_goal", name)
+
+    # -- the rig ------------------------------------------------------------------------
+    @property
+    def rig(self) -> Rig | None:
+        """The rig, or None while a job has borrowed the hardware (see :meth:`lend_rig`)."""
+        return self._rig
+
+    def read_frame(self) -> np.ndarray | None:
+        """A fresh native frame, RGB uint8 (H, W, 3), or None while the rig is lent."""
+        with self._swap:
+            return None if self._rig is None else self._rig.sensor.read()
+
+    def sample(self, *, with_truth: bool = False) -> Sample:
+        """One look at the rig for the render thread (``with_truth``: also the simulator's object pose)."""
+        with self._swap:
+            rig = self._rig
+            if rig is None:
+                return Sample(None, self._background, None, "lent", None, time_s=time.monotonic())
+            frame = rig.sensor.read()
+            truth = rig.ground_truth() if (with_truth and rig.is_simulated) else None
+            return Sample(frame=frame, background=self._background, position_mm=np.asarray(rig.stage.position_mm),
+                          stage_state=rig.stage.state, force_n=rig.force_n(),
+                          object_pos_mm=None if truth is None else truth.object_pos_mm,
+                          object_quat=None if truth is None else truth.object_quat, time_s=time.monotonic())
+
+    @contextlib.contextmanager
+    def lend_rig(self) -> Iterator[None]:
+        """Close the studio's rig for a job that opens the hardware itself, then reopen it.
+
+        Only for hardware (a second simulated rig is a separate world and needs no lending).
+        The caller holds the hardware lock, so no jog is in flight.
+        """
+        with self._swap:
+            rig, self._rig = self._rig, None
+        if rig is not None:
+            rig.close()
+        try:
+            yield
+        finally:
+            reopened = open_rig(self.spec)
+            if self._stop_on_return:  # STOP was pressed while the job had the machine
+                reopened.stage.stop()
+                self._stop_on_return = False
+            with self._swap:
+                self._rig = reopened
+
+    # -- motion: GUI callbacks post, this worker moves -----------------------------------
+    def post_move_by(self, delta_mm) -> None:
+        self._post("move_by", tuple(float(v) for v in delta_mm))
+
+    def post_move_to(self, target_mm) -> None:
+        self._post("move_to", tuple(float(v) for v in target_mm))
+
+    def post_home(self) -> None:
+        self._post("home", ())
+
+    def post_unlock(self) -> None:
+        self._post("unlock", ())
+
+    def _post(self, kind: str, args: tuple) -> None:
+        if self._moves.qsize() >= MAX_PENDING_MOVES and kind in ("move_by", "move_to"):
+            return
+        self._moves.put((kind, args))
+
+    def cancel_pending_moves(self) -> None:
+        """Drop queued stage commands (the one running finishes)."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._moves.get_nowait()
+                self._moves.task_done()
+
+    def motion_idle(self) -> bool:
+        """No stage command queued or running (tests wait on this)."""
+        return self._moves.unfinished_tasks == 0
+
+    def _motion_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                kind, args = self._moves.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._run_motion(kind, args)
+            finally:
+                self._moves.task_done()
+
+    def _run_motion(self, kind: str, args: tuple) -> None:
+        try:
+            with self.hardware.hold(JOG_OWNER, timeout_s=0.5):
+                rig = self._rig
+                if rig is None:
+                    raise HardwareBusyError("the hardware is lent to a job; wait or press STOP")
+                stage = rig.stage
+                if kind == "move_by":
+                    stage.move_by(*args)
+                elif kind == "move_to":
+                    stage.move_to(*args)
+                elif kind == "home":
+                    stage.home()
+                elif kind == "unlock":
+                    stage.unlock()
+                    self.notify("Unlocked", "the stage accepts moves again", "success")
+        except NotImplementedError:
+            self.notify("No homing", "this stage has no homing cycle", "warning")
+        except TactileStudioError as exc:
+            self.notify("Stage", str(exc), "warning")
+        except Exception as exc:  # a driver fault must not kill the motion worker
+            log.exception("stage command %s failed", kind)
+            self.notify("Stage error", f"{exc.__class__.__name__}: {exc}", "error")
+
+    def emergency_stop(self) -> None:
+        """STOP: halt the stage now, drop queued moves, cancel the running job.
+
+        Runs in the caller's thread on purpose: a stop must not wait behind the moves it halts.
+        The stage stays locked until Unlock.
+        """
+        self.cancel_pending_moves()
+        rig = self._rig
+        if rig is not None:
+            try:
+                rig.stage.stop()
+            except Exception as exc:
+                log.exception("stop failed")
+                self.notify("STOP failed", f"{exc.__class__.__name__}: {exc}; use the machine's hardware stop", "error")
+        else:
+            self._stop_on_return = True
+        self.cancel_jobs()
+        self.emit("stopped")
+        self.notify("STOPPED", "the stage is locked; press Unlock to move again", "error")
+
+    def close(self) -> None:
+        self._closed.set()
+        self._motion.join(timeout=5)
+        with self._swap:
+            rig, self._rig = self._rig, None
+        if rig is not None:
+            rig.close()

@@ -1,0 +1,198 @@
+"""The studio in a real browser: Debian's chromium driven by playwright, as a user would.
+
+One studio (simulated ball rig, a temporary workspace, a free port) and one headless
+browser page serve the whole module; the tests run in file order and build on each
+other (jog into contact, capture that as a goal, collect, stop). Screenshots go to
+``tests/artifacts/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
+
+from tactile_studio.data.episodes import EpisodeStore  # noqa: E402
+from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
+
+ARTIFACTS = Path(__file__).parent / "artifacts"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+WAIT_MS = 30_000
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout_s: float = 30.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    workspace = tmp_path_factory.mktemp("workspace")
+    s = Studio(StudioConfig(rig="sim:ball", port=free_port(), workspace=workspace)).start()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def page(studio, tmp_path_factory):
+    with playwright_api.sync_playwright() as p:
+        context = p.chromium.launch_persistent_context(
+            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, headless=True,
+            args=CHROMIUM_ARGS, viewport={"width": 1400, "height": 900})
+        pg = context.pages[0] if context.pages else context.new_page()
+        pg.set_default_timeout(WAIT_MS)
+        pg.goto(studio.url)
+        yield pg
+        context.close()
+
+
+def readout(page) -> tuple[float, float, float]:
+    text = page.locator("p", has_text="Position:").first.inner_text()
+    m = re.search(r"x (-?\d+\.\d+)\s+y (-?\d+\.\d+)\s+z (-?\d+\.\d+)", text)
+    assert m, f"no position in {text!r}"
+    return tuple(float(v) for v in m.groups())
+
+
+def job_status(page) -> str:
+    return page.locator("p", has_text="Job:").first.inner_text()
+
+
+def image_after(page, label: str):
+    return page.locator(f'xpath=//*[normalize-space(text())="{label}"]/following::img[1]')
+
+
+def input_after(page, label: str):
+    """The input next to a label (viser's text inputs are not tied to their label by id)."""
+    return page.locator(f'xpath=//label[normalize-space()="{label}"]/following::input[1]')
+
+
+def shot(page, name: str) -> Path:
+    """A screenshot without the toasts (they cover the 3D view)."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    (ARTIFACTS / ".gitignore").write_text("*\n")  # test output, never committed
+    path = ARTIFACTS / name
+    style = page.add_style_tag(content=".mantine-Notification-root, .mantine-Notifications-root {visibility: hidden}")
+    page.screenshot(path=str(path))
+    style.evaluate("e => e.remove()")
+    return path
+
+
+def test_page_connects_and_live_image_updates(page):
+    page.get_by_role("button", name="STOP").wait_for()
+    image = image_after(page, "Sensor (native)")
+    image.wait_for()
+    first = wait_until(lambda: image.get_attribute("src"), what="a live frame")
+    # the simulated sensor's noise changes every frame, so a live view changes its src
+    playwright_api.expect(image).not_to_have_attribute("src", first, timeout=WAIT_MS)
+    image_after(page, "Model image (48x64)").wait_for()
+
+
+def test_live_view_runs_at_25_fps(studio, page):
+    before, t0 = studio.frames_rendered, time.monotonic()
+    time.sleep(2.0)  # measuring a rate needs an interval
+    fps = (studio.frames_rendered - before) / (time.monotonic() - t0)
+    # The spec is >= 25 fps (the render thread aims at 30). On a CPU that other work already
+    # saturates, only insist that the view is live, so the test is not flaky on shared runners.
+    busy = os.getloadavg()[0] > (os.cpu_count() or 1)
+    assert fps >= (10 if busy else 25), f"render thread at {fps:.1f} fps (load {os.getloadavg()[0]:.1f})"
+
+
+def test_jog_buttons_move_the_stage(studio, page):
+    wait_until(lambda: readout(page)[2] > 8.0, what="the start position in the readout")
+    x0, _, z0 = readout(page)
+    page.get_by_role("button", name="+X", exact=True).click()
+    wait_until(lambda: abs(readout(page)[0] - (x0 + 1.0)) < 0.05, what="x to grow by the 1 mm step")
+    # press into the ball (its top is at z = 7 mm): two 1 mm steps down from 8.5
+    for _ in range(2):
+        page.get_by_role("button", name="-Z", exact=True).click()
+        wait_until(studio.state.motion_idle, what="the move to finish")
+    wait_until(lambda: readout(page)[2] < z0 - 1.9, what="z to drop by 2 mm")
+    playwright_api.expect(page.locator("p", has_text="Force:").first).not_to_have_text(
+        re.compile(r"Force:\s*0\.00 N"), timeout=WAIT_MS)
+
+
+def test_capture_goal_adds_it_to_the_gallery(studio, page):
+    page.get_by_role("tab", name="Goals").click()
+    page.get_by_role("button", name="Capture goal").click()
+    playwright_api.expect(page.locator("p", has_text="Goals:").first).to_contain_text("1 saved", timeout=WAIT_MS)
+    goals = studio.state.goals_dir
+    assert (goals / "goal-001.png").is_file() and (goals / "goal-001_48x64.png").is_file()
+    meta = json.loads((goals / "goal-001.json").read_text())
+    assert meta["name"] == "goal-001" and meta["rig"] == "sim:ball" and len(meta["position_mm"]) == 3
+    assert meta["time"]
+    shot(page, "studio_goals.png")
+    page.get_by_label("Difference to background").check()
+    time.sleep(0.5)  # let a few difference frames (with the centroid) arrive before the picture
+    shot(page, "studio_difference.png")
+    page.get_by_label("Difference to background").uncheck()
+
+
+def _start_collection(page, episodes: int, name: str) -> None:
+    page.get_by_role("tab", name="Jobs").click()
+    episodes_box = page.get_by_label("Episodes")
+    episodes_box.fill(str(episodes))
+    episodes_box.press("Enter")
+    dataset = input_after(page, "Dataset")
+    dataset.fill(name)
+    dataset.press("Enter")
+    page.get_by_role("button", name="Start collection").click()
+
+
+def test_collection_job_runs_to_completion(studio, page):
+    _start_collection(page, 2, "two")
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text("done", timeout=60_000)
+    assert "2/2 episodes" in job_status(page)
+    store = EpisodeStore(studio.state.datasets_dir / "two")
+    assert len(store) == 2
+    episode = store.read(1)
+    assert episode.images.shape[1:] == (48, 64, 3)
+    shot(page, "studio_jobs.png")
+    page.get_by_role("tab", name="Review").click()
+    playwright_api.expect(page.locator("p", has_text="episode 0:").first).to_be_visible(timeout=WAIT_MS)
+    shot(page, "studio_review.png")
+
+
+def test_stop_halts_a_running_job_and_locks_the_stage(studio, page):
+    _start_collection(page, 500, "big")
+    wait_until(lambda: studio.runner.status.state == "running", what="the job to start")
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text("running", timeout=WAIT_MS)
+    page.get_by_role("button", name="STOP").click()
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text("cancelled", timeout=60_000)
+    assert studio.runner.status.state == "cancelled"
+    assert studio.state.rig.stage.state == "locked"
+    playwright_api.expect(page.locator("p", has_text="Position:").first).to_contain_text("LOCKED", timeout=WAIT_MS)
+    assert len(EpisodeStore(studio.state.datasets_dir / "big")) < 500
+    # locked: a jog does nothing until Unlock
+    page.get_by_role("tab", name="Jog").click()
+    x0 = readout(page)[0]
+    page.get_by_role("button", name="-X", exact=True).click()
+    wait_until(studio.state.motion_idle, what="the refused move")
+    assert abs(readout(page)[0] - x0) < 0.01
+    page.get_by_role("button", name="Unlock").click()
+    playwright_api.expect(page.locator("p", has_text="Position:").first).not_to_contain_text("LOCKED",
+                                                                                            timeout=WAIT_MS)
+    page.get_by_role("button", name="-X", exact=True).click()
+    wait_until(lambda: abs(readout(page)[0] - (x0 - 1.0)) < 0.05, what="x to move after Unlock")

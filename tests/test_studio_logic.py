@@ -1,0 +1,295 @@
+"""The studio's logic without a browser: goal store, strips, job runner, state, host and port checks."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import socket
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from tactile_studio.cli import STUDIO_PREFIX, build_parser, main
+from tactile_studio.errors import RecordingError
+from tactile_studio.rig import open_rig
+from tactile_studio.studio import job_defs
+from tactile_studio.studio.app import PortBusyError, Studio, StudioConfig, check_port_free, host_warning
+from tactile_studio.studio.goals import GoalStore, decode_goal_image
+from tactile_studio.studio.jobs import Job, JobBusyError, JobRunner, format_eta, status_line
+from tactile_studio.studio.jog import format_position
+from tactile_studio.studio.review import episode_strip, list_entries
+from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
+from tactile_studio.studio.strips import as_rgb_uint8, film_strip, frames_grid
+
+NATIVE = (240, 320)
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    return data.tobytes()
+
+
+def frame(seed=0, size=NATIVE) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (*size, 3), dtype=np.uint8)
+
+
+# -- goal store --------------------------------------------------------------------------------
+def test_goal_store_save_list_load(tmp_path):
+    store = GoalStore(tmp_path / "goals")
+    goal = store.save(frame(), position_mm=(1.0, -2.0, 6.5), rig="sim:ball")
+    assert goal.name == "goal-001"
+    assert {p.name for p in store.folder.iterdir()} == {"goal-001.png", "goal-001_48x64.png", "goal-001.json"}
+    meta = json.loads((store.folder / "goal-001.json").read_text())
+    assert meta["name"] == "goal-001" and meta["position_mm"] == [1.0, -2.0, 6.5] and meta["rig"] == "sim:ball"
+    assert "T" in meta["time"]  # ISO 8601
+    assert np.array_equal(store.load("goal-001"), frame())
+    assert store.load("goal-001", model=True).shape == (48, 64, 3)
+    assert store.save(frame(1)).name == "goal-002"
+    assert [g.name for g in store.list()] == ["goal-001", "goal-002"]
+    with pytest.raises(RecordingError, match="exists"):
+        store.save(frame(), name="goal-001")
+    with pytest.raises(RecordingError, match="goal name"):
+        store.save(frame(), name="../evil")
+
+
+def test_goal_store_rename_and_delete(tmp_path):
+    store = GoalStore(tmp_path)
+    store.save(frame(), name="a")
+    store.save(frame(1), name="b")
+    renamed = store.rename("a", "ball-left")
+    assert renamed.name == "ball-left"
+    assert not (tmp_path / "a.png").exists() and (tmp_path / "ball-left_48x64.png").exists()
+    assert json.loads((tmp_path / "ball-left.json").read_text())["name"] == "ball-left"
+    with pytest.raises(RecordingError, match="exists"):
+        store.rename("ball-left", "b")
+    store.delete("b")
+    assert [g.name for g in store.list()] == ["ball-left"]
+    assert not list(tmp_path.glob("b.*")) and not list(tmp_path.glob("b_*"))
+    with pytest.raises(RecordingError, match="no goal"):
+        store.delete("b")
+    assert store.gallery("ball-left").dtype == np.uint8
+
+
+def test_upload_validation(tmp_path):
+    with pytest.raises(RecordingError, match="not an image"):
+        decode_goal_image(b"hello, I am a text file", "notes.txt", NATIVE)
+    with pytest.raises(RecordingError, match="cannot be decoded"):
+        decode_goal_image(b"\x89PNG\r\n\x1a\n" + b"\x00garbage" * 20, "broken.png", NATIVE)
+    with pytest.raises(RecordingError, match="empty"):
+        decode_goal_image(b"", "empty.png", NATIVE)
+    same, warnings = decode_goal_image(png_bytes(frame()), "ok.png", NATIVE)
+    assert same.shape == (*NATIVE, 3) and warnings == []
+    resized, warnings = decode_goal_image(png_bytes(frame(size=(48, 64))), "small.png", NATIVE)
+    assert resized.shape == (*NATIVE, 3)
+    assert len(warnings) == 1 and "64x48" in warnings[0] and "resized" in warnings[0]
+    goal, warnings = GoalStore(tmp_path).save_upload(png_bytes(frame(size=(480, 640))), "my goal.png", NATIVE)
+    assert goal.name == "my-goal" and goal.source == "upload" and goal.position_mm is None and warnings
+
+
+# -- strips ------------------------------------------------------------------------------------
+def test_film_strip_and_grid():
+    goal, current = frame(0), frame(1, size=(48, 64))
+    predicted = [np.random.default_rng(i).random((3, 48, 64)).astype(np.float32) for i in range(4)]
+    strip = film_strip(goal, current, predicted, scale=2, labels=True)
+    assert strip.dtype == np.uint8 and strip.ndim == 3 and strip.shape[2] == 3
+    assert strip.shape[0] == 48 * 2 + 14  # one row of tiles under a label bar
+    assert strip.shape[1] > 6 * 64 * 2
+    assert film_strip(None, current, scale=1, labels=False).shape == (48, 2 * 64 + 4, 3)
+    grid = frames_grid(np.zeros((10, 48, 64, 3), np.uint8), scale=1, cols=4, labels=False, gap_px=2)
+    assert grid.shape == (3 * 48 + 2 * 2, 4 * 64 + 3 * 2, 3)
+    assert as_rgb_uint8(np.ones((3, 4, 5))).shape == (4, 5, 3)
+    assert as_rgb_uint8(np.ones((4, 5, 3))).max() == 255
+
+
+# -- job runner ------------------------------------------------------------------------------------
+def test_job_runner_done_failed_and_busy():
+    runner = JobRunner()
+    seen = []
+    runner.subscribe(lambda s: seen.append(s.state))
+    release = threading.Event()
+
+    def slow(progress, cancel):
+        progress({"fraction": 0.5, "text": "half", "eta_s": 3.0})
+        release.wait(5)
+        return 42
+
+    runner.submit(Job("slow", slow))
+    with pytest.raises(JobBusyError):
+        runner.submit(Job("other", lambda p, c: None))
+    release.set()
+    status = runner.wait(5)
+    assert status.state == "done" and status.result == 42 and status.progress["text"] == "half"
+    assert seen[0] == "running" and seen[-1] == "done"
+
+    def broken(progress, cancel):
+        raise ValueError("the dataset is empty")
+
+    runner.submit(Job("broken", broken))
+    status = runner.wait(5)
+    assert status.state == "failed" and "ValueError: the dataset is empty" in status.error
+    assert "failed" in status_line(status) and "the dataset is empty" in status_line(status)
+
+
+def test_job_runner_cancel():
+    runner = JobRunner()
+    started = threading.Event()
+
+    def loop(progress, cancel):
+        started.set()
+        while not cancel.is_set():
+            time.sleep(0.01)
+        return "stopped"
+
+    runner.submit(Job("loop", loop))
+    started.wait(5)
+    assert runner.cancel()
+    assert runner.status.state in ("cancelling", "cancelled")
+    assert runner.wait(5).state == "cancelled"
+    assert not runner.cancel()  # nothing left to cancel
+
+
+def test_hardware_jobs_hold_the_hardware_lock():
+    lock = HardwareLock()
+    runner = JobRunner(lock, hardware_timeout_s=0.1)
+    owner_seen = []
+    runner.submit(Job("drive", lambda p, c: owner_seen.append(lock.owner), uses_hardware=True))
+    runner.wait(5)
+    assert owner_seen == ["drive"] and lock.owner is None
+    with lock.hold("jog"):
+        with pytest.raises(HardwareBusyError, match="jog"):
+            runner.submit(Job("drive", lambda p, c: None, uses_hardware=True))
+        with pytest.raises(HardwareBusyError, match="jog"):
+            with lock.hold("another"):
+                pass
+    assert runner.status.state == "done"
+
+
+def test_collect_job_writes_a_dataset_the_review_panel_reads(tmp_path):
+    runner = JobRunner()
+    updates = []
+    runner.subscribe(lambda s: updates.append(dict(s.progress)))
+    runner.submit(job_defs.make_collect_job("sim:ball", tmp_path / "datasets" / "one", 1))
+    status = runner.wait(60)
+    assert status.state == "done", status.error
+    assert status.result["episodes"] == 1
+    assert updates[-1]["fraction"] == 1.0 and "1/1 episodes" in updates[-1]["text"]
+    entries = list_entries(tmp_path / "datasets", tmp_path / "runs")
+    assert [e.label for e in entries] == ["dataset: one"]
+    strip, caption = episode_strip(entries[0].path, 0)
+    assert strip.dtype == np.uint8 and "episode 0" in caption
+
+
+def test_unwired_jobs_are_disabled_with_a_hint(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("tactile_studio.model", "tactile_studio.control") else real(name, *a))
+    assert job_defs.train_unavailable() == job_defs.TRAIN_HINT
+    assert job_defs.mpc_unavailable() == job_defs.MODEL_HINT
+    assert job_defs.centroid_unavailable() == job_defs.CONTROL_HINT
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
+    assert "make_mpc_job" in job_defs.mpc_unavailable()  # the packages exist, the job is not wired yet
+    with pytest.raises(NotImplementedError, match="make_train_job"):
+        job_defs.make_train_job(None, None, steps=1)
+    with pytest.raises(NotImplementedError, match="make_mpc_job"):
+        job_defs.make_mpc_job(None, None, None, steps=1, cem_samples=8, cem_iters=1, run_dir=None)
+
+
+def test_formatting():
+    assert format_eta(None) == "ETA --" and format_eta(4.4) == "ETA 4 s" and format_eta(75) == "ETA 1:15"
+    assert "-0.000" not in format_position(np.array([-1e-5, 0.0, 8.5]), "idle")
+    assert "LOCKED" in format_position(np.zeros(3), "locked")
+
+
+# -- state: motion worker, STOP, lending the hardware ------------------------------------------------
+def test_state_motion_stop_and_lend(tmp_path):
+    rig = open_rig("sim:ball")
+    notes = []
+    state = StudioState(rig, tmp_path)
+    state.set_notify_sink(lambda title, body, level: notes.append((title, level)))
+    try:
+        x0 = state.rig.stage.position_mm[0]
+        state.post_move_by((1.0, 0.0, 0.0))
+        state._moves.join()
+        assert state.rig.stage.position_mm[0] == pytest.approx(x0 + 1.0, abs=0.05)
+        state.emergency_stop()
+        assert state.rig.stage.state == "locked"
+        state.post_move_by((1.0, 0.0, 0.0))
+        state._moves.join()
+        assert state.rig.stage.position_mm[0] == pytest.approx(x0 + 1.0, abs=0.05)
+        assert ("Stage", "warning") in notes  # the refused move says why
+        state.post_unlock()
+        state._moves.join()
+        assert state.rig.stage.state == "idle"
+        with state.lend_rig():
+            assert state.rig is None and state.sample().stage_state == "lent" and state.read_frame() is None
+            state.emergency_stop()  # STOP while a job has the hardware: the reopened stage comes back locked
+        assert state.rig is not None and state.rig.stage.state == "locked"
+        assert state.sample(with_truth=True).object_pos_mm is not None
+    finally:
+        state.close()
+
+
+# -- host and port ------------------------------------------------------------------------------------
+def test_host_warning():
+    assert host_warning("127.0.0.1") is None and host_warning("localhost") is None and host_warning("::1") is None
+    assert "every network interface" in host_warning("0.0.0.0")
+    assert "WARNING" in host_warning("192.168.1.20")
+
+
+@pytest.fixture
+def busy_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        yield s.getsockname()[1]
+
+
+def test_busy_port_is_a_clear_error(busy_port, capsys):
+    with pytest.raises(PortBusyError, match=f"port {busy_port} .* already in use"):
+        check_port_free("127.0.0.1", busy_port)
+    with pytest.raises(PortBusyError):
+        Studio(StudioConfig(port=busy_port)).start()
+    assert main(["--port", str(busy_port)]) == 2
+    assert "already in use" in capsys.readouterr().err
+
+
+def test_cli_bare_command_is_the_studio():
+    args = build_parser().parse_args(["--port", "9000", "--rig", "sim:die", "--host", "0.0.0.0"])
+    assert args.command is None
+    assert getattr(args, f"{STUDIO_PREFIX}port") == 9000 and getattr(args, f"{STUDIO_PREFIX}rig") == "sim:die"
+    args = build_parser().parse_args(["studio", "--port", "9001"])
+    assert args.command == "studio" and args.port == 9001
+    args = build_parser().parse_args(["stage", "--rig", "sim:stick", "status"])
+    assert args.rig == "sim:stick"
+
+
+def test_bare_command_serves_until_ctrl_c(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "tactile_studio.cli", "--port", str(port), "--workspace",
+                             str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if "open http://" in line:
+                break
+        assert f"http://127.0.0.1:{port}" in "".join(lines), "".join(lines)
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as response:
+            assert response.status == 200 and b"<html" in response.read(2000).lower()
+        assert (tmp_path / "goals").is_dir() and (tmp_path / "datasets").is_dir()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
