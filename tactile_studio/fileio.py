@@ -31,6 +31,7 @@ def atomic_write_bytes(path: Path, write) -> None:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            os.fchmod(f.fileno(), 0o644)  # mkstemp makes 0600; recordings are ordinary files
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

@@ -192,10 +192,23 @@ def test_unwired_jobs_are_disabled_with_a_hint(monkeypatch):
     assert job_defs.centroid_unavailable() == job_defs.CONTROL_HINT
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
     assert "make_mpc_job" in job_defs.mpc_unavailable()  # the packages exist, the job is not wired yet
-    with pytest.raises(NotImplementedError, match="make_train_job"):
-        job_defs.make_train_job(None, None, steps=1)
+    assert job_defs.train_unavailable() is None  # training is wired
     with pytest.raises(NotImplementedError, match="make_mpc_job"):
         job_defs.make_mpc_job(None, None, None, steps=1, cem_samples=8, cem_iters=1, run_dir=None)
+
+
+def test_training_job_trains_and_reports_a_loss_curve(tmp_path):
+    import threading
+
+    from tactile_studio.data.collect import CollectConfig, collect
+
+    collect("sim:ball", tmp_path / "data", CollectConfig(episodes=3, seed=0))
+    job = job_defs.make_train_job(tmp_path / "data", tmp_path / "model", steps=4, config="tiny")
+    assert not job.uses_hardware
+    reports = []
+    result = job.run(reports.append, threading.Event())
+    assert (tmp_path / "model" / "model.pt").exists() and result["steps"] == 4
+    assert reports[-1]["fraction"] == 1.0 and reports[-1]["plot"]["x"]
 
 
 def test_formatting():

@@ -112,3 +112,10 @@ def load_predictor(spec: str | Path, *, task: str | None = None, image_size: tup
 
 def count_parameters(model: torch.nn.Module) -> int:
     return int(sum(np.prod(p.shape) for p in model.parameters()))
+
+
+def export_model(src: str | Path, dst: Path) -> Path:
+    """Write an inference-only, float16 copy of a checkpoint (no optimizer state): a bundled model."""
+    model = load_predictor(src)
+    save_checkpoint(Path(dst), model, dataset=model.dataset_meta, half=True)
+    return Path(dst)

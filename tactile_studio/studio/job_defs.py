@@ -106,19 +106,32 @@ def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int =
                kind="collect")
 
 
-@not_wired
 def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int, config: str = "fast") -> Job:
-    """Training the action-conditioned predictor on one dataset into ``model_dir`` (issue 5).
+    """Training the action-conditioned predictor on one dataset into ``model_dir``.
 
-    To wire it: return ``Job("train ...", run, kind="train")`` whose ``run(progress, cancel)``
-    calls ``tactile_studio.model.train.train(dataset_dir, model_dir, TrainConfig(steps=steps,
-    ...), progress=..., cancel=cancel)`` and maps each ``TrainProgress`` to ``{"fraction":
-    p.step / p.steps, "text": f"step {p.step}, loss {p.loss:.4f}", "eta_s": p.eta_s, "plot":
-    {"title": "loss", "x": [h[0] for h in p.history], "y": [h[1] for h in p.history]}}``.
-    Training does not touch the stage: ``uses_hardware=False``.
+    Calls :func:`tactile_studio.model.train.train`, the function behind ``tactile-studio
+    train``; resumes when ``model_dir`` already holds a checkpoint. Training does not touch
+    the stage, so it may run while someone jogs.
     """
-    raise NotImplementedError("training is not wired into the studio yet: fill in "
-                              "tactile_studio/studio/job_defs.py:make_train_job (issue 5)")
+    from tactile_studio.model.train import TrainConfig, TrainProgress, train
+
+    cfg = TrainConfig(config=config, steps=steps, val_every=max(1, min(250, steps // 4)))
+    model_dir = Path(model_dir)
+
+    def run(progress: Callable[[dict], None], cancel) -> dict:
+        def on_progress(p: TrainProgress) -> None:
+            val = f", validation {p.val_loss:.5f}" if p.val_loss is not None else ""
+            progress({"fraction": p.step / p.steps, "eta_s": p.eta_s,
+                      "text": f"step {p.step}/{p.steps}, loss {p.loss:.5f}{val}",
+                      "plot": {"title": "validation loss", "x": [h[0] for h in p.history],
+                               "y": [h[2] for h in p.history]}})
+
+        final = train(Path(dataset_dir), model_dir, cfg, resume=(model_dir / "model.pt").exists(),
+                      progress=on_progress, cancel=cancel)
+        return {"model": str(model_dir), "steps": final.step, "val_loss": final.val_loss,
+                "elapsed_s": final.elapsed_s}
+
+    return Job(name=f"train {config} on {Path(dataset_dir).name}", run=run, uses_hardware=False, kind="train")
 
 
 @not_wired

@@ -1,0 +1,34 @@
+"""``tactile-studio bench-model``: replan time of the fast and the paper predictor, side by side."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench-model", help="time one MPC replan of the fast and the paper predictor",
+                       description="CEM at the paper's budget (3 iterations x 100 samples, horizon 15) "
+                       "with each predictor, alternately in one process; prints medians and the ratio.")
+    p.add_argument("--fast-replans", type=int, default=20)
+    p.add_argument("--paper-replans", type=int, default=3, help="each takes about a minute on a 2-core CPU")
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from tactile_studio.bench.model_speed import compare_replan_times
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = compare_replan_times({"fast": args.fast_replans, "paper": args.paper_replans}, samples=args.samples)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"device cpu; CEM 3 x {args.samples} samples, horizon 15")
+    print(f"{'config':7} {'params':>10} {'replans':>8} {'median s':>9} {'p90 s':>8}")
+    for r in rows:
+        print(f"{r.config:7} {r.parameters:10d} {r.replans:8d} {r.median_s:9.3f} {r.p90_s:8.3f}")
+    fast, paper = rows
+    print(f"paper / fast median replan time: {paper.median_s / fast.median_s:.0f}x")
+    return 0
