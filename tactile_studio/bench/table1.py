@@ -1,0 +1,248 @@
+"""The paper's Table 1 and Figs. 5-6 on the simulated rig: tactile MPC vs the centroid baseline.
+
+Per episode ``i`` of a task (seeds are lists, so every stream is independent)::
+
+    goal   = make_goal(rig, default_rng([seed, i, 0]))     a reset, a press, random moves
+    start  = default_rng([seed, i, 1])                      a fresh Generator per controller:
+                                                            the same reset, jitter and depth
+    for controller in (mpc, centroid): run_episode(...)     20 steps, then scored
+    CEM    = default_rng([seed, i, 2])
+
+Metrics (from the simulator's true indentation maps): L2 (mm) between the pressure
+centroids of the final and the goal frame, the final-image MSE at 48x64, and for the die
+success = the goal face on top. ``results.json`` keeps the issue's schema (and adds
+fields); ``table1.md`` and the ``fig_*.png`` plots sit beside it; every run is recorded
+under ``runs/<controller>/ep_XXX`` for the studio's review panel.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from tactile_studio.bench.goals import GoalConfig, make_goal
+from tactile_studio.bench.plots import threshold_plot, write_png
+from tactile_studio.control.centroid import CentroidConfig, CentroidController
+from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, write_run
+from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.errors import ConfigError
+from tactile_studio.fileio import atomic_write_bytes
+from tactile_studio.rig import SIM_TASKS, open_rig
+
+CONTROLLERS = ("mpc", "centroid")
+PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centroid": 8.86},
+         "die": {"mpc": 0.866, "centroid": 0.466}}  # Table 1: median L2 mm (ball, stick), success (die)
+LABELS = {"mpc": "tactile MPC", "centroid": "centroid baseline"}
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One task's benchmark."""
+
+    task: str = "ball"
+    episodes: int = 30  # the paper: 30 trials per task
+    seed: int = 0
+    controllers: tuple[str, ...] = CONTROLLERS
+    run: RunConfig = field(default_factory=RunConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    centroid_gain_mm_per_px: float | None = None  # None: the tuned per-task constant (centroid.TASK_GAINS)
+    goals: GoalConfig = field(default_factory=GoalConfig)
+    save_runs: bool = True
+
+    def __post_init__(self) -> None:
+        if self.task not in SIM_TASKS:
+            raise ConfigError(f"BenchConfig.task must be one of {', '.join(SIM_TASKS)}, got {self.task!r}")
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise ConfigError(f"BenchConfig.episodes must be a positive integer, got {self.episodes!r}")
+        bad = set(self.controllers) - set(CONTROLLERS)
+        if bad or not self.controllers:
+            raise ConfigError(f"BenchConfig.controllers must be some of {CONTROLLERS}, got {self.controllers!r}")
+
+
+Progress = Callable[[str, int, str, RunRecord], None]  # (task, episode, controller, record)
+
+
+def median_or_none(values: list[float | None]) -> float | None:
+    """Median, counting None (no contact at the end) as infinitely far; None if that is the median."""
+    if not values:
+        return None
+    v = np.array([math.inf if x is None else x for x in values], dtype=float)
+    m = float(np.median(v))
+    return m if math.isfinite(m) else None
+
+
+def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator):
+    if name == "mpc":
+        if predictor is None:
+            raise ConfigError("the MPC controller needs a predictor (--model)")
+        return TactileMPC(predictor, cfg.mpc, rng=rng, task=cfg.task)
+    gain = cfg.centroid_gain_mm_per_px
+    return CentroidController(CentroidConfig.for_task(cfg.task) if gain is None
+                              else CentroidConfig(gain_mm_per_px=gain))
+
+
+def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: str = "",
+             progress: Progress | None = None) -> dict:
+    """Run one task's benchmark; write results.json, table1.md and plots to ``out_dir`` (if given).
+
+    Returns:
+        The results dictionary (the schema of ``results.json``).
+    """
+    out = None if out_dir is None else Path(out_dir)
+    per: dict[str, list[dict]] = {c: [] for c in cfg.controllers}
+    replan: list[float] = []
+    with open_rig(f"sim:{cfg.task}", seed=cfg.seed) as rig:
+        for i in range(cfg.episodes):
+            goal = make_goal(rig, np.random.default_rng([cfg.seed, i, 0]), goal_cfg=cfg.goals, run_cfg=cfg.run)
+            for name in cfg.controllers:
+                controller = make_controller(name, cfg, predictor, np.random.default_rng([cfg.seed, i, 2]))
+                record = run_episode(rig, controller, goal.image, config=cfg.run,
+                                     rng=np.random.default_rng([cfg.seed, i, 1]), goal_truth=goal.truth)
+                record.info.update({"episode": i, "seed": cfg.seed, "goal_attempts": goal.attempts,
+                                    "start_truth": goal.start_truth})
+                run_dir = None
+                if out is not None and cfg.save_runs:
+                    run_dir = write_run(out / "runs" / name / f"ep_{i:03d}", record)
+                m = record.metrics
+                final = m.get("final_truth") or {}
+                per[name].append({"l2_mm": m["l2_mm"], "mse": m["mse"], "success": m["success"],
+                                  "goal_face": goal.truth["die_top_face"], "final_face": final.get("die_top_face"),
+                                  "deflection_err_deg": m.get("deflection_err_deg"),
+                                  "run": None if run_dir is None else str(run_dir.relative_to(out))})
+                if name == "mpc":
+                    replan.extend(record.arrays["replan_s"][record.arrays["planned"]].tolist())
+                if progress is not None:
+                    progress(cfg.task, i, name, record)
+    results = summarise(cfg, per, replan, model_name)
+    if out is not None:
+        write_outputs(out, [results])
+    return results
+
+
+def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: list[float], model_name: str) -> dict:
+    controllers = {}
+    for name, eps in per.items():
+        success = [e["success"] for e in eps]
+        controllers[name] = {
+            "median_l2_mm": median_or_none([e["l2_mm"] for e in eps]),
+            "median_mse": median_or_none([e["mse"] for e in eps]),
+            "success_rate": (float(np.mean(success)) if cfg.task == "die" and eps else None),
+            "successes": int(sum(bool(s) for s in success)) if cfg.task == "die" else None,
+            "p90_l2_mm": _percentile([e["l2_mm"] for e in eps], 90),
+            "median_deflection_err_deg": median_or_none([e["deflection_err_deg"] for e in eps])
+            if cfg.task == "stick" else None,
+            "episodes": eps,
+        }
+    r = np.asarray(replan, dtype=float)
+    return {
+        "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "model": model_name,
+        "controllers": controllers,
+        "replan_s": {"median": float(np.median(r)) if r.size else None,
+                     "p90": float(np.percentile(r, 90)) if r.size else None, "count": int(r.size)},
+        "date": _dt.date.today().isoformat(),
+        "paper": PAPER[cfg.task],
+        "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "horizon": cfg.mpc.horizon_for(cfg.task),
+                   "centroid_gain_mm_per_px": CentroidConfig.for_task(cfg.task).gain_mm_per_px
+                   if cfg.centroid_gain_mm_per_px is None else cfg.centroid_gain_mm_per_px,
+                   "goals": asdict(cfg.goals)},
+    }
+
+
+def _percentile(values: list[float | None], q: float) -> float | None:
+    v = np.array([math.inf if x is None else x for x in values], dtype=float)
+    if not v.size:
+        return None
+    p = float(np.percentile(v, q))
+    return p if math.isfinite(p) else None
+
+
+def _fmt(value, fmt: str) -> str:
+    return "n/a" if value is None else format(value, fmt)
+
+
+def table_markdown(all_results: list[dict]) -> str:
+    """The paper's Table 1 for the tasks in ``all_results`` (median L2 mm; die: success)."""
+    tasks = [r["task"] for r in all_results]
+    heads = {"ball": "ball: median L2 [mm]", "stick": "analog stick: median L2 [mm]", "die": "die: success"}
+    lines = ["| controller | " + " | ".join(heads[t] for t in tasks) + " |",
+             "|---|" + "---|" * len(tasks)]
+    names = [c for c in CONTROLLERS if any(c in r["controllers"] for r in all_results)]
+    for name in names:
+        cells = []
+        for r in all_results:
+            c = r["controllers"].get(name)
+            if c is None:
+                cells.append("-")
+            elif r["task"] == "die":
+                cells.append(f"{100 * c['success_rate']:.1f} % ({c['successes']}/{len(c['episodes'])})")
+            else:
+                cells.append(_fmt(c["median_l2_mm"], ".2f"))
+        lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| task | controller | median L2 [mm] | p90 L2 [mm] | median MSE | episodes |")
+    lines.append("|---|---|---|---|---|---|")
+    for r in all_results:
+        for name, c in r["controllers"].items():
+            lines.append(f"| {r['task']} | {LABELS[name]} | {_fmt(c['median_l2_mm'], '.2f')} | "
+                         f"{_fmt(c['p90_l2_mm'], '.2f')} | {_fmt(c['median_mse'], '.5f')} | {len(c['episodes'])} |")
+    rp = [(r["task"], r["replan_s"]) for r in all_results if r["replan_s"]["median"] is not None]
+    if rp:
+        lines.append("")
+        lines.append("MPC replan time: " + "; ".join(f"{t} median {s['median']:.3f} s, p90 {s['p90']:.3f} s"
+                                                    for t, s in rp))
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(out: Path, all_results: list[dict]) -> None:
+    """results.json (one task) or one per task folder, table1.md, and the threshold plots."""
+    out.mkdir(parents=True, exist_ok=True)
+    for r in all_results:
+        folder = out if len(all_results) == 1 else out / r["task"]
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(folder / "results.json", lambda f, r=r: f.write(json.dumps(r, indent=2).encode()))
+        ctrl = r["controllers"]
+        l2 = {LABELS[n]: [e["l2_mm"] for e in c["episodes"]] for n, c in ctrl.items()}
+        mse = {LABELS[n]: [e["mse"] for e in c["episodes"]] for n, c in ctrl.items()}
+        write_png(folder / "fig_l2.png", threshold_plot(l2, title=f"{r['task']}: final centroid distance to the goal",
+                                                        xlabel="distance threshold [mm]"))
+        write_png(folder / "fig_mse.png", threshold_plot(mse, title=f"{r['task']}: final image MSE to the goal",
+                                                         xlabel="MSE threshold"))
+    text = table_markdown(all_results)
+    atomic_write_bytes(out / "table1.md", lambda f: f.write(text.encode()))
+
+
+def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str], object] | None,
+              model: str | None = None, progress: Progress | None = None) -> list[dict]:
+    """Run several tasks; ``load(name_or_path)`` gives each task's predictor (default name: the task).
+
+    One task writes into ``out_dir``; several write into ``out_dir/<task>/`` each, plus a
+    combined ``out_dir/table1.md``.
+    """
+    out = Path(out_dir)
+    results = []
+    for task in tasks:
+        cfg = replace(base, task=task)
+        name = model or task
+        predictor = load(name) if ("mpc" in cfg.controllers and load is not None) else None
+        folder = out if len(tasks) == 1 else out / task
+        results.append(run_task(cfg, predictor, folder, model_name=name, progress=progress))
+    if len(tasks) > 1:
+        text = table_markdown(results)
+        atomic_write_bytes(out / "table1.md", lambda f: f.write(text.encode()))
+    return results
+
+
+def load_model(name_or_path: str):
+    """The predictor for ``--model`` (a bundled name such as ``ball``, or a checkpoint path)."""
+    try:
+        from tactile_studio.model.checkpoint import load_predictor
+    except ImportError as exc:
+        raise ConfigError(f"no predictor is available to load {name_or_path!r} "
+                          f"(tactile_studio.model.checkpoint: {exc}); train one or use --controller centroid") from None
+    return load_predictor(name_or_path)

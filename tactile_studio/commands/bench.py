@@ -1,0 +1,104 @@
+"""``tactile-studio bench``: the paper's Table 1 and Figs. 5-6 on the simulated rig."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from tactile_studio.errors import ConfigError
+
+TASKS = ("ball", "stick", "die")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="reproduce Table 1: tactile MPC vs the centroid baseline on the simulated rig",
+        description="For each episode, make a goal as a user would (press, random in-contact moves, "
+        "capture), reset to another random start, and run both controllers on it; write "
+        "results.json, table1.md, fig_l2.png, fig_mse.png and every run under runs/.",
+    )
+    p.add_argument("--task", choices=[*TASKS, "all"], default="ball")
+    p.add_argument("--episodes", type=int, default=30, help="trials per task (default 30, as the paper)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True, help="output directory (must not exist yet)")
+    p.add_argument("--model", default=None, help="predictor name or checkpoint (default: the task's bundled model)")
+    p.add_argument("--controllers", default="mpc,centroid", help="comma-separated: mpc, centroid (default both)")
+    p.add_argument("--steps", type=int, default=20, help="control steps per episode (default 20)")
+    p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100, paper text)")
+    p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
+    p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
+    p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
+    p.add_argument("--tune-centroid", action="store_true",
+                   help="instead: grid-search the baseline's gain on held-out goals and print the scores")
+    p.set_defaults(func=run)
+
+
+def _config(args: argparse.Namespace):
+    from tactile_studio.bench.table1 import BenchConfig
+    from tactile_studio.control.cem import CEMConfig
+    from tactile_studio.control.episode import RunConfig
+    from tactile_studio.control.mpc import MPCConfig
+
+    overrides = {k: v for k, v in (("samples", args.samples), ("iterations", args.iterations),
+                                   ("noise_beta", args.noise_beta)) if v is not None}
+    cem = dataclasses.replace(CEMConfig(), **overrides)
+    controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+    return BenchConfig(task="ball", episodes=args.episodes, seed=args.seed, controllers=controllers,
+                       run=RunConfig(steps=args.steps), mpc=MPCConfig(cem=cem, warm_start=args.warm_start))
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    tasks = list(TASKS) if args.task == "all" else [args.task]
+    if args.tune_centroid:
+        return _tune(args, tasks)
+    from tactile_studio.bench.table1 import load_model, run_bench, table_markdown
+
+    if args.out.exists() and any(args.out.iterdir()):
+        raise ConfigError(f"{args.out} already holds files; choose a new --out")
+    base = _config(args)
+    bar = tqdm(total=len(tasks) * base.episodes * len(base.controllers), unit="run", dynamic_ncols=True,
+               file=sys.stdout)
+
+    def on_run(task, episode, controller, record):
+        bar.update(1)
+        l2 = record.metrics["l2_mm"]
+        bar.set_postfix_str(f"{task} ep {episode} {controller}: L2 {'n/a' if l2 is None else f'{l2:.2f}'} mm")
+
+    try:
+        results = run_bench(tasks, base, args.out, load=load_model, model=args.model, progress=on_run)
+    finally:
+        bar.close()
+    print(table_markdown(results))
+    for r in results:
+        s = r["replan_s"]
+        if s["median"] is not None:
+            print(f"{r['task']}: MPC replan time median {s['median']:.3f} s, p90 {s['p90']:.3f} s "
+                  f"({s['count']} replans)")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _tune(args: argparse.Namespace, tasks: list[str]) -> int:
+    import json
+
+    from tactile_studio.bench.tune_centroid import tune_centroid
+    from tactile_studio.control.episode import RunConfig
+
+    report = {}
+    for task in tasks:
+        print(f"{task}: gain [mm/px]  median L2 [mm]  success")
+        best, scores = tune_centroid(task, episodes=args.episodes, seed=args.seed, run_cfg=RunConfig(steps=args.steps),
+                                     progress=lambda s: print(
+                                         f"  {s.gain_mm_per_px:+6.2f}  {'n/a' if s.median_l2_mm is None else f'{s.median_l2_mm:8.3f}'}"
+                                         f"  {'' if s.success_rate is None else f'{100 * s.success_rate:.0f} %'}"))
+        print(f"{task}: best gain {best:+.2f} mm/px")
+        report[task] = {"best": best, "scores": [dataclasses.asdict(s) for s in scores]}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "centroid_tuning.json").write_text(json.dumps(report, indent=2))
+    print(f"wrote {args.out / 'centroid_tuning.json'}")
+    return 0

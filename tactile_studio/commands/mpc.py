@@ -1,0 +1,89 @@
+"""``tactile-studio mpc``: drive the sensor toward a goal image and record the run."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import sys
+from pathlib import Path
+
+from tactile_studio.errors import ConfigError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "mpc",
+        help="run tactile MPC (or the centroid baseline) toward a goal image and record the run",
+        description="Start the rig as data collection does (reset, press into the object), then let "
+        "the controller act for --steps steps toward the goal image, and write a run directory "
+        "(goal, frames, actions, predictions, costs, timings, metrics).",
+    )
+    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die | path/to/rig.toml")
+    p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
+    p.add_argument("--model", default=None,
+                   help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
+    p.add_argument("--controller", choices=("mpc", "centroid"), default="mpc")
+    p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
+    p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100)")
+    p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
+    p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None,
+                   help="run directory to create (default recordings/runs/<date-time>_<controller>)")
+    p.set_defaults(func=run)
+
+
+def build_controller(args: argparse.Namespace, task: str | None):
+    """The controller the arguments ask for."""
+    import dataclasses
+
+    import numpy as np
+
+    from tactile_studio.control.cem import CEMConfig
+    from tactile_studio.control.centroid import CentroidConfig, CentroidController
+    from tactile_studio.control.mpc import MPCConfig, TactileMPC
+
+    if args.controller == "centroid":
+        return CentroidController(CentroidConfig.for_task(task))
+    from tactile_studio.bench.table1 import load_model
+
+    predictor = load_model(args.model or task or "ball")
+    cem = CEMConfig()
+    overrides = {k: v for k, v in (("samples", args.samples), ("iterations", args.iterations)) if v is not None}
+    if overrides:
+        cem = dataclasses.replace(cem, **overrides)
+    return TactileMPC(predictor, MPCConfig(cem=cem, warm_start=args.warm_start),
+                      rng=np.random.default_rng([args.seed, 2]), task=task)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tactile_studio.control.episode import RunConfig, goal_from_file, run_episode, write_run
+    from tactile_studio.rig import open_rig
+
+    if args.steps < 1:
+        raise ConfigError(f"--steps must be at least 1, got {args.steps}")
+    out = args.out or Path("recordings/runs") / f"{_dt.datetime.now():%Y%m%d-%H%M%S}_{args.controller}"
+    if out.exists():
+        raise ConfigError(f"{out} already exists; runs are never overwritten")
+    with open_rig(args.rig, seed=args.seed) as rig:
+        goal, warning = goal_from_file(args.goal, rig.sensor.native_size)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
+        controller = build_controller(args, rig.task)
+
+        def on_step(step, answer, frame):
+            a = answer.action_mm
+            cost = "" if answer.cost is None else f" cost {answer.cost:.5f}"
+            print(f"step {step:2d}: action ({a[0]:+.2f}, {a[1]:+.2f}, {a[2]:+.2f}) mm{cost} "
+                  f"({answer.replan_s * 1e3:.0f} ms)")
+
+        record = run_episode(rig, controller, goal, config=RunConfig(steps=args.steps),
+                             rng=np.random.default_rng([args.seed, 1]), progress=on_step)
+    write_run(out, record)
+    m = record.metrics
+    replan = record.info.get("replan_s_median")
+    print(f"wrote {out}: final image MSE {m['mse']:.5f}"
+          + (f", median replan {replan:.3f} s" if replan is not None and args.controller == "mpc" else ""))
+    return 0

@@ -1,0 +1,415 @@
+"""Run any controller on any rig for N steps, and record the run as a directory.
+
+A run (the authors: 20 steps) starts as data collection does: reset (simulator), go to
+the start pose with a small random offset, press until contact, press a random depth
+further. Each step the controller sees the frame and the action really executed; its
+answer is clipped to the data's action bounds, to the travel box, and to a depth band
+below first contact that follows the object (too much force: up; contact lost: down),
+and sent through the contact guard. These are the same rules as
+:mod:`tactile_studio.data.collect`; they are restated in :class:`RunConfig` because
+``control`` may not import ``data`` (docs/architecture.md). Files go through the leaf
+:mod:`tactile_studio.fileio`.
+
+A run directory, written whole or not at all (a temporary sibling directory, every file
+fsync'ed, then renamed)::
+
+    run.json        controller, rig, goal truth, final metrics, timings, per-step scalars
+    goal.png        the goal image as given (native size)
+    goal_model.png  the goal at the model size, 48x64
+    arrays.npz      frames (N+1, 48, 64, 3) uint8, actions_mm (N, 3) executed,
+                    commanded_mm (N, 3), positions_mm (N+1, 3), costs (N,) NaN = none,
+                    replan_s (N,), planned (N,) bool (the step ran the planner),
+                    truth_centroid_mm (N+1, 2) NaN = none, force_n (N+1,) NaN = unknown,
+                    MPC only: plans_mm (N, H, 3) NaN = no plan, predictions (N, H, h, w, 3) uint8
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tactile_studio.control import Controller, ControlStep, Observation
+from tactile_studio.errors import ConfigError, ContactLimitError, RecordingError
+from tactile_studio.fileio import fsync_dir
+from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Rig
+from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+from tactile_studio.rig.images import to_model_image
+
+RUN_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a run starts and which limits every action obeys (the collection protocol's values)."""
+
+    steps: int = 20  # control steps per run (the authors: 20)
+    action_xy_mm: float = 6.0  # +- per step, the data's bound
+    action_z_mm: float = 0.5
+    press_depth_mm: tuple[float, float] = (0.3, 1.0)  # drawn per run, past first contact
+    depth_band_mm: tuple[float, float] = (0.15, 1.4)  # z stays this far below first contact
+    start_jitter_mm: float = 2.0
+    contact_step_mm: float = 0.2
+    contact_force_n: float = 0.05  # contact where a load cell reads above this...
+    contact_deviation: float = 6.0  # ...else where the image deviates this much (levels)
+    max_force_n: float = 6.0  # the guard refuses downward moves above this
+    relief_mm: float = 0.4  # the band's shift when the force is too high or contact is lost
+    max_deviation: float = 120.0  # image-based guard limit for rigs without a load cell
+    save_native: bool = False  # also keep the native frames (25x the disk)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"RunConfig.steps must be a positive integer, got {self.steps!r}")
+        for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm", "relief_mm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"RunConfig.{name} must be a finite number >= 0, got {v!r}")
+
+    @property
+    def bounds_mm(self) -> np.ndarray:
+        return np.array([self.action_xy_mm, self.action_xy_mm, self.action_z_mm])
+
+
+@dataclass
+class RunRecord:
+    """One recorded run; arrays as in the module docstring."""
+
+    controller: str
+    rig: str
+    task: str | None
+    goal: np.ndarray  # RGB uint8 (H, W, 3), as given
+    goal_model: np.ndarray  # (48, 64, 3)
+    arrays: dict[str, np.ndarray]
+    goal_truth: dict | None = None  # centroid_mm, die_top_face, stick_deflection_deg
+    metrics: dict = field(default_factory=dict)  # l2_mm, mse, success, final truth
+    info: dict = field(default_factory=dict)  # timings, config, cancelled, seed...
+
+    @property
+    def steps(self) -> int:
+        return int(self.arrays["actions_mm"].shape[0])
+
+
+def truth_dict(truth: GroundTruth | None) -> dict | None:
+    """The parts of a simulator ground truth that score a run, JSON-ready."""
+    if truth is None:
+        return None
+    c = truth.contact_centroid_mm
+    return {"centroid_mm": None if c is None else [float(v) for v in c],
+            "die_top_face": truth.die_top_face,
+            "stick_deflection_deg": None if truth.stick_deflection_deg is None
+            else [float(v) for v in truth.stick_deflection_deg],
+            "force_n": float(truth.force_n)}
+
+
+def image_mse(a: np.ndarray, b: np.ndarray) -> float:
+    """Pixel MSE of two RGB uint8 images at the model size, in [0, 1] units."""
+    x = to_model_image(a, MODEL_SIZE).astype(np.float64) / 255.0
+    y = to_model_image(b, MODEL_SIZE).astype(np.float64) / 255.0
+    return float(np.mean((x - y) ** 2))
+
+
+def final_metrics(goal: np.ndarray, final: np.ndarray, goal_truth: dict | None, final_truth: dict | None) -> dict:
+    """l2_mm between the true pressure centroids (None when either shows no contact), the
+    final-image MSE, success (die: the goal face on top; None for other tasks) and, for the
+    stick, deflection_err_deg (the L2 between the goal's and the final stick deflections)."""
+    out: dict = {"mse": image_mse(goal, final), "l2_mm": None, "success": None}
+    if goal_truth and final_truth:
+        g, f = goal_truth.get("centroid_mm"), final_truth.get("centroid_mm")
+        if g is not None and f is not None:
+            out["l2_mm"] = float(np.linalg.norm(np.subtract(g, f)))
+        gd, fd = goal_truth.get("stick_deflection_deg"), final_truth.get("stick_deflection_deg")
+        if gd is not None and fd is not None:  # what the stick task really asks for; images see it only partly
+            out["deflection_err_deg"] = float(np.linalg.norm(np.subtract(gd, fd)))
+        if goal_truth.get("die_top_face") is not None:
+            out["success"] = bool(final_truth.get("die_top_face") == goal_truth["die_top_face"])
+        out["final_truth"] = final_truth
+    return out
+
+
+class DepthBand:
+    """The z range below first contact the sensor keeps to; it follows the object."""
+
+    def __init__(self, z_contact_mm: float, cfg: RunConfig, z_limits: tuple[float, float]):
+        self.cfg, self.z_limits = cfg, z_limits
+        self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])
+        self.hi = min(z_limits[1], z_contact_mm - cfg.depth_band_mm[0])
+
+    def update(self, force_n: float | None, in_contact: bool) -> None:
+        shift = self.cfg.relief_mm if force_n is not None and force_n > self.cfg.max_force_n else (
+            -self.cfg.relief_mm if not in_contact else 0.0)
+        self.lo = float(np.clip(self.lo + shift, *self.z_limits))
+        self.hi = float(np.clip(self.hi + shift, self.lo, self.z_limits[1]))
+
+
+class RigSession:
+    """A rig with its guard and contact test, for one run or one goal capture."""
+
+    def __init__(self, rig: Rig, cfg: RunConfig):
+        self.rig, self.cfg = rig, cfg
+        has_force = rig.force_n() is not None
+        guard = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
+                            step_mm=1.0)
+        self.stage = GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
+        self.background = rig.sensor.background()
+        self.commanded = np.asarray(self.stage.position_mm, dtype=float)
+        self.band: DepthBand | None = None
+
+    def in_contact(self, frame: np.ndarray | None = None) -> bool:
+        force = self.rig.force_n()
+        if force is not None:
+            return force >= self.cfg.contact_force_n
+        frame = self.rig.sensor.read() if frame is None else frame
+        return deviation(frame, self.background) >= self.cfg.contact_deviation
+
+    def start(self, rng: np.random.Generator) -> None:
+        """Reset (simulator), go to the start pose plus jitter, press until contact and deeper."""
+        cfg, rig, limits = self.cfg, self.rig, self.stage.limits
+        if rig.is_simulated:
+            rig.reset(rng)
+        self.background = rig.sensor.background()
+        start = rig.start_mm if rig.start_mm is not None else np.asarray(self.stage.position_mm, dtype=float)
+        jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
+        self.stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
+        while not self.in_contact():
+            here = np.asarray(self.stage.position_mm)
+            if here[2] - cfg.contact_step_mm < limits.z_mm[0]:
+                raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the sensor?")
+            self.stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
+        z_contact = float(self.stage.position_mm[2])
+        self.band = DepthBand(z_contact, cfg, limits.z_mm)
+        target = np.asarray(self.stage.position_mm, dtype=float).copy()
+        target[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), self.band.lo, self.band.hi)
+        self.commanded = np.asarray(self.stage.position_mm, dtype=float)
+        self.move(target - self.commanded)
+
+    def move(self, action_mm) -> np.ndarray:
+        """Clip ``action_mm`` to the bounds, the box and the depth band, move; returns the executed action."""
+        if self.band is None:
+            raise ConfigError("start() the session before moving it")
+        action = np.clip(np.asarray(action_mm, dtype=float).reshape(3), -self.cfg.bounds_mm, self.cfg.bounds_mm)
+        target = self.stage.limits.clip(self.commanded + action)
+        target[2] = np.clip(target[2], self.band.lo, self.band.hi)
+        try:
+            self.stage.move_to(*target)
+        except ContactLimitError:  # the guard refused the downward part: move only sideways
+            target[2] = max(float(self.stage.position_mm[2]), target[2])
+            self.stage.move_to(*target)
+        executed = target - self.commanded
+        self.commanded = target
+        return executed
+
+    def lift(self) -> None:
+        start_z = self.rig.start_mm[2] if self.rig.start_mm is not None else self.stage.limits.z_mm[1]
+        c = self.commanded
+        self.stage.move_to(*self.stage.limits.clip(np.array([c[0], c[1], max(c[2], start_z)])))
+
+
+Progress = Callable[[int, ControlStep, np.ndarray], None]  # (step, answer, frame before it)
+
+
+def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: RunConfig | None = None,
+                rng: np.random.Generator, goal_truth: dict | None = None, progress: Progress | None = None,
+                cancel: threading.Event | None = None, lift: bool = True) -> RunRecord:
+    """Start the rig, then let ``controller`` act for ``config.steps`` steps toward ``goal``.
+
+    Args:
+        rig: any rig; a simulated one is reset from ``rng`` and scored with its ground truth.
+        controller: a :class:`~tactile_studio.control.Controller`.
+        goal: RGB uint8 (H, W, 3) goal image (native or model size).
+        config: the run protocol.
+        rng: seeds the reset, the start jitter and the press depth (not the controller).
+        goal_truth: :func:`truth_dict` of the goal, where known (the benchmark's goals).
+        progress: called after each step with the step index, the answer and the frame.
+        cancel: set it to stop after the current step; the record says ``cancelled``.
+        lift: lift the sensor off after the final frame.
+    """
+    cfg = config or RunConfig()
+    session = RigSession(rig, cfg)
+    session.start(rng)
+    controller.reset(goal, session.background)
+    frames, natives, positions, truths, forces = [], [], [], [], []
+    executed_all, commanded_all, answers = [], [], []
+
+    def observe() -> np.ndarray:
+        frame = rig.sensor.read()
+        frames.append(to_model_image(frame, MODEL_SIZE))
+        if cfg.save_native:
+            natives.append(frame)
+        positions.append(np.asarray(session.stage.position_mm, dtype=np.float32))
+        truths.append(truth_dict(rig.ground_truth()))
+        force = rig.force_n()
+        forces.append(np.nan if force is None else force)
+        return frame
+
+    t_start = time.perf_counter()
+    frame, executed, cancelled = observe(), None, False
+    for step in range(cfg.steps):
+        if cancel is not None and cancel.is_set():
+            cancelled = True
+            break
+        answer = controller.act(Observation(frame=frame, executed_mm=executed, position_mm=positions[-1], step=step))
+        session.band.update(rig.force_n(), session.in_contact(frame))
+        executed = session.move(answer.action_mm)
+        commanded_all.append(np.asarray(answer.action_mm, dtype=np.float32).reshape(3))
+        executed_all.append(executed.astype(np.float32))
+        answers.append(answer)
+        if progress is not None:
+            progress(step, answer, frame)
+        frame = observe()
+    final_truth = truths[-1]
+    if lift:
+        session.lift()
+    arrays = _arrays(frames, natives, positions, truths, forces, executed_all, commanded_all, answers)
+    goal_model = to_model_image(np.asarray(goal), MODEL_SIZE)
+    metrics = final_metrics(goal, frames[-1], goal_truth, final_truth)
+    replan = arrays["replan_s"][arrays["planned"]] if arrays["planned"].any() else arrays["replan_s"]
+    info = {"run_s": time.perf_counter() - t_start, "cancelled": cancelled, "config": asdict(cfg),
+            "replan_s_median": float(np.median(replan)) if replan.size else None}
+    return RunRecord(controller=controller.name, rig=rig.spec, task=rig.task, goal=np.asarray(goal),
+                     goal_model=goal_model, arrays=arrays, goal_truth=goal_truth, metrics=metrics, info=info)
+
+
+def _arrays(frames, natives, positions, truths, forces, executed, commanded, answers) -> dict[str, np.ndarray]:
+    n = len(answers)
+    out = {
+        "frames": np.stack(frames),
+        "positions_mm": np.stack(positions).astype(np.float32),
+        "actions_mm": np.asarray(executed, dtype=np.float32).reshape(n, 3),
+        "commanded_mm": np.asarray(commanded, dtype=np.float32).reshape(n, 3),
+        "costs": np.array([np.nan if a.cost is None else a.cost for a in answers], dtype=np.float64),
+        "replan_s": np.array([a.replan_s for a in answers], dtype=np.float64),
+        "planned": np.array([a.plan_mm is not None for a in answers], dtype=bool),
+        "force_n": np.asarray(forces, dtype=np.float32),
+        "truth_centroid_mm": np.array([[np.nan, np.nan] if t is None or t["centroid_mm"] is None else t["centroid_mm"]
+                                       for t in truths], dtype=np.float32),
+    }
+    if natives:
+        out["native"] = np.stack(natives)
+    if truths and truths[0] is not None and truths[0]["die_top_face"] is not None:
+        out["truth_die_face"] = np.array([t["die_top_face"] for t in truths], dtype=np.int16)
+    shaped = [a for a in answers if a.plan_mm is not None and a.predicted is not None]
+    if shaped:
+        plan_shape, pred_shape = shaped[0].plan_mm.shape, shaped[0].predicted.shape
+        plans = np.full((n, *plan_shape), np.nan, dtype=np.float32)
+        preds = np.zeros((n, *pred_shape), dtype=np.uint8)
+        for i, a in enumerate(answers):
+            if a.plan_mm is not None and a.predicted is not None:
+                plans[i], preds[i] = a.plan_mm, a.predicted
+        out["plans_mm"], out["predictions"] = plans, preds
+    return out
+
+
+# ---------------------------------------------------------------------- files
+def _write(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RecordingError("could not encode a PNG")
+    return buf.tobytes()
+
+
+def write_run(run_dir: Path, record: RunRecord) -> Path:
+    """Write ``record`` to ``run_dir`` atomically (RecordingError if it exists already)."""
+    run_dir = Path(run_dir)
+    if run_dir.exists():
+        raise RecordingError(f"{run_dir} already exists; runs are never overwritten, choose a new --out")
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{run_dir.name}.", suffix=".tmp", dir=run_dir.parent))
+    try:
+        meta = {"format_version": RUN_FORMAT_VERSION, "controller": record.controller, "rig": record.rig,
+                "task": record.task, "steps": record.steps, "goal_truth": record.goal_truth,
+                "metrics": record.metrics, "info": record.info,
+                "costs": [None if not math.isfinite(c) else c for c in record.arrays["costs"].tolist()],
+                "replan_s": record.arrays["replan_s"].tolist(),
+                "actions_mm": record.arrays["actions_mm"].tolist()}
+        _write(tmp / "run.json", json.dumps(meta, indent=2).encode())
+        _write(tmp / "goal.png", _png(record.goal))
+        _write(tmp / "goal_model.png", _png(record.goal_model))
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **record.arrays)
+        _write(tmp / "arrays.npz", buf.getvalue())
+        os.rename(tmp, run_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(run_dir.parent)
+    return run_dir
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3); RecordingError if it is missing or not an image."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"{path}: no such image file")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise RecordingError(f"{path}: not an image OpenCV can read (expected a PNG or JPEG)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def goal_from_file(path: Path, native_size: tuple[int, int]) -> tuple[np.ndarray, str | None]:
+    """Load a goal image for a sensor of ``native_size`` (H, W).
+
+    The model size (48x64) and the native size are taken as they are; another size with the
+    same aspect ratio (within 2 %) is resized to the native size, with a warning returned;
+    any other shape is refused.
+
+    Returns:
+        (RGB uint8 image, warning or None).
+
+    Raises:
+        RecordingError: the file is missing or not an image.
+        ConfigError: the image cannot be a frame of this sensor.
+    """
+    image = read_image(path)
+    h, w = image.shape[:2]
+    if (h, w) in (tuple(MODEL_SIZE), tuple(native_size)):
+        return image, None
+    nh, nw = native_size
+    if abs((w / h) / (nw / nh) - 1.0) > 0.02:
+        raise ConfigError(f"{path}: a {w}x{h} goal image cannot be a frame of this sensor ({nw}x{nh}, or the "
+                          f"model's {MODEL_SIZE[1]}x{MODEL_SIZE[0]}); capture the goal with the same sensor")
+    resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA if w > nw else cv2.INTER_LINEAR)
+    return resized, f"{path}: goal image is {w}x{h}, resized to the sensor's {nw}x{nh}"
+
+
+def read_run(run_dir: Path) -> RunRecord:
+    """Load a run directory (for the studio's review panel); RecordingError if it is incomplete."""
+    run_dir = Path(run_dir)
+    try:
+        meta = json.loads((run_dir / "run.json").read_text())
+        with np.load(run_dir / "arrays.npz", allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError as exc:
+        raise RecordingError(f"{run_dir} is not a complete run directory ({exc.filename} is missing)") from None
+    except (OSError, ValueError, json.JSONDecodeError) as exc:
+        raise RecordingError(f"{run_dir}: unreadable run ({exc.__class__.__name__}: {exc})") from None
+    return RunRecord(controller=meta["controller"], rig=meta["rig"], task=meta.get("task"),
+                     goal=read_image(run_dir / "goal.png"), goal_model=read_image(run_dir / "goal_model.png"),
+                     arrays=arrays, goal_truth=meta.get("goal_truth"), metrics=meta.get("metrics", {}),
+                     info=meta.get("info", {}))
+
+
+def list_runs(root: Path) -> list[Path]:
+    """Complete run directories under ``root`` (temporary ones of an interrupted writer are skipped)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted(p.parent for p in root.rglob("run.json") if not p.parent.name.startswith("."))

@@ -1,0 +1,212 @@
+"""Tactile MPC: plan action sequences through the predictor with CEM, execute the first action.
+
+Each step (paper, Sec. III; the authors' configs):
+
+1. keep the last C real frames (the context) and the C-1 actions executed between them;
+2. encode the context once, then let CEM score candidate sequences of ``H / action_repeat``
+   planned actions, each held for ``action_repeat`` steps (5 x 3 for ball and stick,
+   6 x 3 for the die), by rolling the predictor out over all H steps;
+3. cost = sum over the H predicted frames of the pixel MSE to the goal image at the
+   predictor's ``model_size``, the last frame weighted ``last_frame_weight`` (10, as in the
+   authors' code);
+4. return the first action of the lowest-cost sequence, that sequence, its predicted frames,
+   its cost and the replanning time.
+
+CEM samples in normalised units (actions divided by the dataset's per-axis std, as the
+authors), inside the bounds the model was trained on. The first control step sends a zero
+action, as the authors did: it gives the model a second real context frame.
+
+The predictor is anything with the interface of ``tactile_studio.model`` (see docs/control.md):
+``context_frames``, ``model_size``, ``action_std_mm``, ``action_bounds_mm``,
+``to_model_images``, ``encode_context`` and ``rollout``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from tactile_studio.control import ControlStep, Observation
+from tactile_studio.control.cem import CEM, CEMConfig, shift_plan
+from tactile_studio.errors import ConfigError
+from tactile_studio.rig.base import MODEL_SIZE
+from tactile_studio.rig.images import to_model_image
+
+TASK_HORIZON = {"ball": 15, "stick": 15, "die": 18}  # H of the authors' configs (x action_repeat 3)
+TASK_SAMPLES = {"ball": 400, "stick": 200, "die": 200}  # the authors' configs; the paper text says 100
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Tactile MPC settings (defaults: the paper and the authors' code)."""
+
+    horizon: int | None = None  # H predicted steps; None: the task's (15 ball/stick, 18 die)
+    action_repeat: int = 3  # each planned action is held this many steps, as in the data
+    # The paper's CEM (3 x 100, 10 elites, full covariance, 1.5-std truncation) but a smaller
+    # initial std: with std 1 (= the data's ~3.5 mm per step) the 15-step samples random-walk
+    # the contact ~20 mm and the pixel cost goes flat; 0.5 on held-out goals (docs/control.md).
+    cem: CEMConfig = field(default_factory=lambda: CEMConfig(init_std=0.5))
+    last_frame_weight: float = 10.0  # authors' code: the final predicted frame counts 10x
+    zero_first_action: bool = True  # authors: the first control step sends a zero action
+    warm_start: bool = False  # iCEM: start CEM from the shifted previous mean (authors: no)
+    plan_z: bool = True  # plan the z displacement too (False: z actions are 0, depth is held)
+    action_bounds_mm: tuple[float, float, float] | None = None  # +- per axis; None: the predictor's
+    batch_size: int | None = None  # samples per rollout call; None: all at once
+
+    def __post_init__(self) -> None:
+        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            raise ConfigError(f"MPCConfig.horizon must be a positive integer or None, got {self.horizon!r}")
+        if not isinstance(self.action_repeat, int) or self.action_repeat < 1:
+            raise ConfigError(f"MPCConfig.action_repeat must be a positive integer, got {self.action_repeat!r}")
+        if self.horizon is not None and self.horizon % self.action_repeat:
+            raise ConfigError(f"MPCConfig.horizon ({self.horizon}) must be a multiple of action_repeat "
+                              f"({self.action_repeat})")
+        if not self.last_frame_weight >= 0:
+            raise ConfigError(f"MPCConfig.last_frame_weight must be >= 0, got {self.last_frame_weight!r}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise ConfigError(f"MPCConfig.batch_size must be positive or None, got {self.batch_size!r}")
+
+    def horizon_for(self, task: str | None) -> int:
+        return self.horizon if self.horizon is not None else TASK_HORIZON.get(task or "", 15)
+
+
+def frame_weights(horizon: int, last_frame_weight: float) -> np.ndarray:
+    """(H,) the cost weight of each predicted frame: 1, ..., 1, ``last_frame_weight``."""
+    w = np.ones(horizon)
+    w[-1] = last_frame_weight
+    return w
+
+
+class TactileMPC:
+    """The deep tactile MPC controller.
+
+    Args:
+        predictor: the action-conditioned video predictor (interface in the module docstring).
+        config: settings.
+        rng: the generator CEM samples from.
+        task: the task name, for the default horizon (default: ``predictor.task``).
+    """
+
+    name = "mpc"
+
+    def __init__(self, predictor, config: MPCConfig | None = None, *, rng: np.random.Generator,
+                 task: str | None = None):
+        self.predictor = predictor
+        self.config = config or MPCConfig()
+        self.task = task if task is not None else getattr(predictor, "task", None)
+        self.horizon = self.config.horizon_for(self.task)  # H
+        if self.horizon % self.config.action_repeat:
+            raise ConfigError(f"the horizon {self.horizon} is not a multiple of action_repeat "
+                              f"{self.config.action_repeat}")
+        self.blocks = self.horizon // self.config.action_repeat  # planned actions
+        self.context_frames = int(predictor.context_frames)  # C
+        self.std_mm = np.asarray(predictor.action_std_mm, dtype=float).reshape(3)
+        if np.any(self.std_mm <= 0):
+            raise ConfigError(f"predictor.action_std_mm must be positive, got {self.std_mm}")
+        bounds = self.config.action_bounds_mm or predictor.action_bounds_mm
+        self.bounds_mm = np.asarray(bounds, dtype=float).reshape(3)
+        self.weights = frame_weights(self.horizon, self.config.last_frame_weight)
+        self.planner = CEM(self.config.cem, rng)
+        self._goal: torch.Tensor | None = None
+        self._frames: list[np.ndarray] = []  # each (3, 48, 64) float32 in [0, 1]
+        self._actions: list[np.ndarray] = []  # executed actions between the frames, (3,) mm
+        self._prev_mean: np.ndarray | None = None  # (blocks, 3) normalised
+
+    # ------------------------------------------------------------------ state
+    def reset(self, goal: np.ndarray, background: np.ndarray | None = None) -> None:
+        """Start a run toward ``goal`` (RGB uint8 (H, W, 3), any size). The background is unused."""
+        goal = np.asarray(goal)
+        if goal.ndim != 3 or goal.shape[2] != 3 or goal.dtype != np.uint8:
+            raise ConfigError(f"the goal must be an RGB uint8 image (H, W, 3), got {goal.dtype} {goal.shape}")
+        with torch.no_grad():
+            self._goal = self.predictor.to_model_images(goal[None]).float()  # (1, 3, h, w)
+        self._frames, self._actions, self._prev_mean = [], [], None
+
+    def _observe(self, obs: Observation) -> None:
+        frame = to_model_image(np.asarray(obs.frame), MODEL_SIZE).astype(np.float32) / 255.0
+        if self._frames:
+            executed = np.zeros(3) if obs.executed_mm is None else np.asarray(obs.executed_mm, dtype=float)
+            self._actions.append(executed.reshape(3))
+        self._frames.append(frame.transpose(2, 0, 1))  # (48, 64, 3) -> (3, 48, 64)
+        keep = self.context_frames
+        self._frames = self._frames[-keep:]
+        self._actions = self._actions[-(keep - 1):] if keep > 1 else []
+
+    def context(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model's inputs now: context (1, C, 3, 48, 64) and past actions (1, C-1, 3) mm.
+
+        Before C real frames exist, the earliest frame is repeated with zero actions
+        between the copies (a still sensor sees a still image).
+        """
+        c = self.context_frames
+        frames = [self._frames[0]] * (c - len(self._frames)) + self._frames
+        actions = [np.zeros(3)] * (c - 1 - len(self._actions)) + self._actions
+        ctx = torch.from_numpy(np.stack(frames)[None].astype(np.float32))  # (1, C, 3, 48, 64)
+        past = torch.from_numpy(np.asarray(actions, dtype=np.float32).reshape(1, c - 1, 3))  # (1, C-1, 3)
+        return ctx, past
+
+    # ------------------------------------------------------------------ planning
+    def to_steps_mm(self, normalised: np.ndarray) -> np.ndarray:
+        """(N, blocks, 3) normalised planned actions -> (N, H, 3) per-step actions in mm."""
+        mm = normalised * self.std_mm  # (N, blocks, 3)
+        if not self.config.plan_z:
+            mm = mm.copy()
+            mm[..., 2] = 0.0
+        return np.repeat(mm, self.config.action_repeat, axis=1)  # (N, H, 3)
+
+    def act(self, obs: Observation) -> ControlStep:
+        """Plan from the newest observation and return the first action of the best plan."""
+        if self._goal is None:
+            raise ConfigError("TactileMPC.act() before reset(goal)")
+        self._observe(obs)
+        if self.config.zero_first_action and obs.step == 0:
+            return ControlStep(action_mm=np.zeros(3), info={"zero_first_action": True})
+        t0 = time.perf_counter()
+        goal = self._goal  # (1, 3, h, w), on the predictor's device
+        device = goal.device
+        weights = torch.from_numpy(self.weights.astype(np.float32)).to(device)  # (H,)
+        best = {"cost": np.inf, "frames": None}
+        batch = self.config.batch_size
+        with torch.no_grad():
+            ctx, past = self.context()
+            state = self.predictor.encode_context(ctx.to(device), past.to(device))
+
+            def cost_fn(normalised: np.ndarray) -> np.ndarray:
+                steps = torch.from_numpy(self.to_steps_mm(normalised).astype(np.float32)).to(device)  # (N, H, 3)
+                chunks = [steps] if batch is None else torch.split(steps, batch)
+                frames = torch.cat([self.predictor.rollout(state, chunk) for chunk in chunks])  # (N, H, 3, h, w)
+                mse = ((frames - goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
+                costs = (mse * weights).sum(dim=1).cpu().numpy().astype(float)  # (N,)
+                i = int(np.argmin(costs))
+                if costs[i] < best["cost"]:  # keep the frames of the best sample seen: no extra rollout
+                    best["cost"], best["frames"] = float(costs[i]), frames[i].clone()
+                return costs
+
+            bound = self.bounds_mm / self.std_mm  # (3,) normalised
+            init = None
+            if self.config.warm_start and self._prev_mean is not None:
+                init = self._prev_mean  # already moved one step on (see _shift_fraction)
+            result = self.planner.optimize(cost_fn, horizon=self.blocks, dim=3, lower=-bound, upper=bound,
+                                           init_mean=init)
+        self._prev_mean = self._shift_fraction(result.mean)
+        plan_mm = self.to_steps_mm(result.best[None])[0]  # (H, 3)
+        predicted = None
+        if best["frames"] is not None:
+            predicted = (best["frames"].clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        return ControlStep(action_mm=plan_mm[0].copy(), plan_mm=plan_mm, predicted=predicted,
+                           cost=float(result.best_cost), replan_s=time.perf_counter() - t0,
+                           info={"cem_costs": result.iteration_costs, "evaluations": result.evaluations})
+
+    def _shift_fraction(self, mean: np.ndarray) -> np.ndarray:
+        """The mean as it would look one step later, at block resolution.
+
+        One executed step is 1/action_repeat of a block: expand to steps, drop the first
+        (:func:`shift_plan`), pad with the last, and average back into blocks.
+        """
+        r = self.config.action_repeat
+        steps = np.repeat(mean, r, axis=0)  # (H, 3)
+        steps = shift_plan(steps, 1)
+        return steps.reshape(self.blocks, r, 3).mean(axis=1)

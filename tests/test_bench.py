@@ -1,0 +1,95 @@
+"""The Table 1 benchmark on a tiny run with the fake predictor, and the commands' goal checks."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from tactile_studio.bench.table1 import BenchConfig, run_bench, run_task
+from tactile_studio.cli import main
+from tactile_studio.control.cem import CEMConfig
+from tactile_studio.control.episode import RunConfig, read_run
+from tactile_studio.control.mpc import MPCConfig
+from tactile_studio.errors import ConfigError
+from tactile_studio.rig import open_rig
+from tests.fakes.predictors import ShiftPredictor
+
+TINY = dict(episodes=2, run=RunConfig(steps=3), mpc=MPCConfig(cem=CEMConfig(samples=20)))
+
+
+def check_schema(r, task, episodes, controllers):
+    assert {"task", "episodes", "seed", "model", "controllers", "replan_s"} <= set(r)
+    assert r["task"] == task and r["episodes"] == episodes and isinstance(r["seed"], int)
+    assert isinstance(r["model"], str)
+    assert set(r["controllers"]) == set(controllers)
+    for c in r["controllers"].values():
+        assert {"median_l2_mm", "median_mse", "success_rate", "episodes"} <= set(c)
+        assert len(c["episodes"]) == episodes
+        for e in c["episodes"]:
+            assert {"l2_mm", "mse", "success"} <= set(e)
+            assert isinstance(e["mse"], float) and (e["l2_mm"] is None or isinstance(e["l2_mm"], float))
+            assert (e["success"] is None) == (task != "die")
+        assert (c["success_rate"] is None) == (task != "die")
+        assert c["median_mse"] is None or isinstance(c["median_mse"], float)
+    assert set(r["replan_s"]) >= {"median", "p90"}
+
+
+def test_ball_results_match_the_schema(tmp_path):
+    with open_rig("sim:ball") as rig:
+        predictor = ShiftPredictor(background=rig.sensor.background())
+    results = run_task(BenchConfig(task="ball", seed=3, **TINY), predictor, tmp_path, model_name="fake-shift")
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(results))
+    check_schema(on_disk, "ball", 2, ("mpc", "centroid"))
+    assert on_disk["model"] == "fake-shift" and on_disk["replan_s"]["median"] > 0
+    for name in ("table1.md", "fig_l2.png", "fig_mse.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert cv2.imread(str(tmp_path / "fig_l2.png")).shape == (420, 640, 3)
+    assert "tactile MPC" in (tmp_path / "table1.md").read_text()
+    run = read_run(tmp_path / on_disk["controllers"]["mpc"]["episodes"][1]["run"])
+    assert run.goal_truth["centroid_mm"] is not None and run.steps == 3
+    # both controllers saw the same goal
+    other = read_run(tmp_path / on_disk["controllers"]["centroid"]["episodes"][1]["run"])
+    np.testing.assert_array_equal(run.goal, other.goal)
+
+
+def test_die_reports_a_success_rate_and_all_writes_a_combined_table(tmp_path):
+    base = BenchConfig(episodes=1, run=RunConfig(steps=2), controllers=("centroid",))
+    results = run_bench(["die", "ball"], base, tmp_path, load=None)
+    check_schema(results[0], "die", 1, ("centroid",))
+    assert isinstance(results[0]["controllers"]["centroid"]["success_rate"], float)
+    assert (tmp_path / "die" / "results.json").is_file() and (tmp_path / "ball" / "fig_mse.png").is_file()
+    table = (tmp_path / "table1.md").read_text()
+    assert "die: success" in table and "ball: median L2" in table
+
+
+def test_bench_config_errors():
+    with pytest.raises(ConfigError, match="task"):
+        BenchConfig(task="cube")
+    with pytest.raises(ConfigError, match="controllers"):
+        BenchConfig(controllers=("pid",))
+
+
+def test_mpc_command_refuses_bad_goal_images(tmp_path, capsys):
+    (tmp_path / "notes.png").write_text("hello")
+    assert main(["mpc", "--goal", str(tmp_path / "notes.png"), "--controller", "centroid",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "not an image" in capsys.readouterr().err
+    cv2.imwrite(str(tmp_path / "square.png"), np.zeros((50, 50, 3), np.uint8))
+    assert main(["mpc", "--goal", str(tmp_path / "square.png"), "--controller", "centroid",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "cannot be a frame" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_mpc_command_runs_the_baseline_and_resizes_with_a_warning(tmp_path, capsys):
+    with open_rig("sim:ball") as rig:
+        rig.press(0.6)
+        goal = rig.sensor.read()
+    cv2.imwrite(str(tmp_path / "goal.png"), cv2.cvtColor(cv2.resize(goal, (160, 120)), cv2.COLOR_RGB2BGR))
+    assert main(["mpc", "--goal", str(tmp_path / "goal.png"), "--controller", "centroid", "--steps", "2",
+                 "--out", str(tmp_path / "run")]) == 0
+    captured = capsys.readouterr()
+    assert "resized" in captured.err and "step  1" in captured.out
+    assert read_run(tmp_path / "run").steps == 2

@@ -1,0 +1,91 @@
+"""Tactile MPC with the fake predictor: the pieces act() returns, and progress on sim:ball."""
+
+import numpy as np
+import pytest
+
+from tactile_studio.control import Observation
+from tactile_studio.control.cem import CEMConfig
+from tactile_studio.control.episode import RigSession, RunConfig, run_episode, truth_dict
+from tactile_studio.control.mpc import MPCConfig, TactileMPC, frame_weights
+from tactile_studio.errors import ConfigError
+from tactile_studio.rig import open_rig
+from tests.fakes.predictors import ShiftPredictor
+
+
+def frame(col, row=24, size=(48, 64)):
+    img = np.full((*size, 3), 90, np.uint8)
+    img[row - 3:row + 4, col - 3:col + 4] = 220
+    return img
+
+
+def test_act_returns_the_documented_pieces():
+    predictor = ShiftPredictor()
+    mpc = TactileMPC(predictor, MPCConfig(cem=CEMConfig(samples=40)), rng=np.random.default_rng(0))
+    assert (mpc.horizon, mpc.blocks) == (15, 5)
+    mpc.reset(frame(40), frame(32))
+    first = mpc.act(Observation(frame=frame(32), step=0))
+    np.testing.assert_array_equal(first.action_mm, 0.0)  # the authors' zero first action
+    assert first.plan_mm is None and predictor.rollout_calls == 0
+    step = mpc.act(Observation(frame=frame(32), executed_mm=np.zeros(3), step=1))
+    assert step.action_mm.shape == (3,) and step.plan_mm.shape == (15, 3)
+    assert step.predicted.shape == (15, 24, 32, 3) and step.predicted.dtype == np.uint8
+    assert np.isfinite(step.cost) and step.replan_s > 0
+    assert predictor.rollout_calls == 3  # one fused batch per CEM iteration, no extra rollout
+    np.testing.assert_array_equal(step.plan_mm[0], step.plan_mm[2])  # blocks of action_repeat = 3
+    assert np.all(np.abs(step.plan_mm) <= predictor.action_bounds_mm + 1e-6)
+    assert step.action_mm[0] < 0  # contact must go right: the ball sensor moves left
+    assert step.cost == pytest.approx(min(step.info["cem_costs"]))
+
+
+def test_context_is_padded_until_c_frames_exist():
+    mpc = TactileMPC(ShiftPredictor(task="die", context_frames=3), MPCConfig(zero_first_action=False,
+                     cem=CEMConfig(samples=20)), rng=np.random.default_rng(0))
+    assert mpc.horizon == 18
+    mpc.reset(frame(40), frame(32))
+    mpc.act(Observation(frame=frame(32), step=0))
+    ctx, past = mpc.context()
+    assert ctx.shape == (1, 3, 3, 48, 64) and past.shape == (1, 2, 3)
+    mpc.act(Observation(frame=frame(30), executed_mm=np.array([1.0, 0, 0]), step=1))
+    ctx, past = mpc.context()
+    np.testing.assert_allclose(past[0].numpy(), [[0, 0, 0], [1, 0, 0]])
+    assert not np.allclose(ctx[0, 1].numpy(), ctx[0, 2].numpy())
+
+
+def test_weights_and_config_checks():
+    np.testing.assert_array_equal(frame_weights(4, 10.0), [1, 1, 1, 10])
+    with pytest.raises(ConfigError, match="multiple"):
+        MPCConfig(horizon=10, action_repeat=3)
+    with pytest.raises(ConfigError, match="reset"):
+        TactileMPC(ShiftPredictor(), rng=np.random.default_rng(0)).act(Observation(frame=frame(30)))
+
+
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_mpc_moves_the_ball_toward_a_nearby_goal(warm_start):
+    cfg = RunConfig(steps=6)
+    with open_rig("sim:ball", seed=0) as rig:
+        session = RigSession(rig, cfg)
+        session.start(np.random.default_rng(4))  # the run starts where the goal's moves began
+        session.move([3.0, -2.0, 0.0])
+        goal, goal_truth = rig.sensor.read(), truth_dict(rig.ground_truth())
+        session.lift()
+        predictor = ShiftPredictor(background=rig.sensor.background())
+        mpc = TactileMPC(predictor, MPCConfig(warm_start=warm_start), rng=np.random.default_rng(1))
+        record = run_episode(rig, mpc, goal, config=cfg, rng=np.random.default_rng(4), goal_truth=goal_truth)
+    dist = np.linalg.norm(record.arrays["truth_centroid_mm"] - np.array(goal_truth["centroid_mm"]), axis=1)
+    assert dist[-1] < 0.6 * dist[0]
+    assert record.arrays["predictions"].shape == (6, 15, 24, 32, 3)
+    assert record.arrays["planned"].tolist() == [False] + [True] * 5
+
+
+def test_the_real_predictor_class_plugs_in():
+    """An untrained tactile_studio.model predictor: shapes and the interface, not quality."""
+    model = pytest.importorskip("tactile_studio.model.predictor")
+    torch = pytest.importorskip("torch")
+    net = model.TactilePredictor(model.config_for("tiny"), action_std_mm=(3.5, 3.5, 0.3), task="ball").eval()
+    mpc = TactileMPC(net, MPCConfig(cem=CEMConfig(samples=16), zero_first_action=False),
+                     rng=np.random.default_rng(0))
+    mpc.reset(frame(40), frame(32))
+    with torch.no_grad():
+        step = mpc.act(Observation(frame=frame(32), step=0))
+    assert step.plan_mm.shape == (15, 3) and step.predicted.shape == (15, *net.model_size, 3)
+    assert np.all(np.abs(step.action_mm) <= net.action_bounds_mm + 1e-6)
