@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tactile_studio.model.layers import ConvLSTMCell, apply_cdna, base_grid, composite, warp
+from tactile_studio.model.layers import ConvLSTMCell, apply_cdna, base_grid, composite
 
 
 @dataclass(frozen=True)
@@ -112,6 +112,10 @@ class _LatentCore(nn.Module):
         gh, gw = cfg.flow_grid
         self.fields = nn.Linear(cfg.hidden, 5 * gh * gw)  # 2 flow + 3 mask logits
         self.generated = nn.Linear(cfg.hidden, 3 * h * w)
+        # Bilinear upsampling of the (gh, gw) fields to (h, w), as a fixed matrix (gh*gw, h*w).
+        eye = torch.eye(gh * gw).view(gh * gw, 1, gh, gw)
+        up = F.interpolate(eye, size=(h, w), mode="bilinear", align_corners=False).view(gh * gw, h * w)
+        self.register_buffer("upsample", up, persistent=False)
         nn.init.zeros_(self.fields.weight)
         nn.init.zeros_(self.fields.bias)
         with torch.no_grad():
@@ -134,22 +138,28 @@ class _LatentCore(nn.Module):
         for k in range(t):
             h = self.gru(emb[:, k], h)
             hs.append(h)
-        hs = torch.stack(hs, dim=1).flatten(0, 1)  # (B*T, hidden): decode every step of every sample at once
+        # Decode every step of every sample in one batch, time-major so that each step's
+        # slice is contiguous: (T*B, hidden).
+        hs = torch.stack(hs, dim=0).flatten(0, 1)
         mh, mw = cfg.model_size
-        gh, gw = cfg.flow_grid
-        fields = self.fields(hs).view(b * t, 5, gh, gw)
-        fields = F.interpolate(fields, size=(mh, mw), mode="bilinear", align_corners=False).view(b, t, 5, mh, mw)
-        flow = cfg.max_flow_px * torch.tanh(fields[:, :, :2] / cfg.max_flow_px)
-        masks = fields[:, :, 2:]
-        gen = torch.sigmoid(self.generated(hs)).view(b, t, 3, mh, mw)
-        grid = base_grid(mh, mw, actions.device, actions.dtype)
+        fields = self.fields(hs).view(t * b * 5, -1) @ self.upsample  # bilinear 6x8 -> h x w as one GEMM
+        fields = fields.view(t, b, 5, mh, mw)
+        masks = torch.softmax(fields[:, :, 2:], dim=2)  # (T, B, 3, h, w): moved previous, first, generated
+        gen = torch.sigmoid(self.generated(hs)).view(t, b, 3, mh, mw)
+        # The first-frame and generated terms of the composite do not depend on the previous
+        # frame: blend them for all steps at once; only the warp stays in the loop.
+        still = masks[:, :, 1:2] * last + masks[:, :, 2:3] * gen  # (T, B, 3, h, w)
+        moved_weight = masks[:, :, 0:1].contiguous()
+        flow = cfg.max_flow_px * torch.tanh(fields[:, :, :2] / cfg.max_flow_px)  # (T, B, 2, h, w) px
+        scale = torch.tensor([2.0 / mw, 2.0 / mh], device=actions.device, dtype=actions.dtype)
+        grids = (flow.permute(0, 1, 3, 4, 2) * scale + base_grid(mh, mw, actions.device, actions.dtype))
         prev, out = last, []
         for k in range(t):
             if teacher is not None and k > 0 and teacher_prob > 0:
                 use_truth = (torch.rand(b, 1, 1, 1, device=actions.device) < teacher_prob).to(prev.dtype)
                 prev = use_truth * teacher[:, k - 1] + (1 - use_truth) * prev
-            candidates = torch.stack([warp(prev, flow[:, k], grid), last, gen[:, k]], dim=1)
-            prev = composite(candidates, masks[:, k])
+            moved = F.grid_sample(prev, grids[k], mode="bilinear", padding_mode="border", align_corners=False)
+            prev = torch.addcmul(still[k], moved_weight[k], moved)
             out.append(prev)
         return torch.stack(out, dim=1)
 
