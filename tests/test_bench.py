@@ -41,17 +41,23 @@ def test_ball_results_match_the_schema(tmp_path):
     results = run_task(BenchConfig(task="ball", seed=3, **TINY), predictor, tmp_path, model_name="fake-shift")
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(results))
-    check_schema(on_disk, "ball", 2, ("mpc", "centroid"))
+    check_schema(on_disk, "ball", 2, ("mpc", "centroid", "centroid_p"))
     assert on_disk["model"] == "fake-shift" and on_disk["replan_s"]["median"] > 0
+    assert on_disk["config"]["centroid"]["mode"] == "fixed" and on_disk["config"]["centroid_p"]["mode"] == "proportional"
+    assert on_disk["config"]["torch_threads"] >= 1
     for name in ("table1.md", "fig_l2.png", "fig_mse.png"):
         assert (tmp_path / name).stat().st_size > 0
     assert cv2.imread(str(tmp_path / "fig_l2.png")).shape == (420, 640, 3)
-    assert "tactile MPC" in (tmp_path / "table1.md").read_text()
+    table = (tmp_path / "table1.md").read_text()
+    assert "tactile MPC" in table and "centroid baseline (paper: fixed step)" in table
+    assert "proportional centroid (not in the paper)" in table
     run = read_run(tmp_path / on_disk["controllers"]["mpc"]["episodes"][1]["run"])
     assert run.goal_truth["centroid_mm"] is not None and run.steps == 3
     # both controllers saw the same goal
-    other = read_run(tmp_path / on_disk["controllers"]["centroid"]["episodes"][1]["run"])
-    np.testing.assert_array_equal(run.goal, other.goal)
+    for name in ("centroid", "centroid_p"):
+        other = read_run(tmp_path / on_disk["controllers"][name]["episodes"][1]["run"])
+        np.testing.assert_array_equal(run.goal, other.goal)
+        assert other.controller == name
 
 
 def test_die_reports_a_success_rate_and_all_writes_a_combined_table(tmp_path):
@@ -69,6 +75,28 @@ def test_bench_config_errors():
         BenchConfig(task="cube")
     with pytest.raises(ConfigError, match="controllers"):
         BenchConfig(controllers=("pid",))
+    with pytest.raises(ConfigError, match="centroid_step_mm"):
+        BenchConfig(centroid_step_mm=0.0)
+
+
+def test_centroid_overrides_and_thread_defaults():
+    from tactile_studio.bench.table1 import centroid_config
+    from tactile_studio.control.mpc import default_threads, set_threads
+
+    cfg = BenchConfig(task="stick", centroid_step_mm=2.0, centroid_gain_mm_per_px=-0.75)
+    fixed, prop = centroid_config("centroid", cfg), centroid_config("centroid_p", cfg)
+    assert (fixed.mode, fixed.sign, fixed.step_mm) == ("fixed", 1, 2.0)
+    assert (prop.mode, prop.gain_mm_per_px) == ("proportional", -0.75)
+    assert default_threads(1) == 1 and default_threads(2) == 1 and default_threads(16) == 8
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert set_threads(1) == 1 and torch.get_num_threads() == 1
+        with pytest.raises(ConfigError):
+            set_threads(0)
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_mpc_command_refuses_bad_goal_images(tmp_path, capsys):
@@ -93,3 +121,19 @@ def test_mpc_command_runs_the_baseline_and_resizes_with_a_warning(tmp_path, caps
     captured = capsys.readouterr()
     assert "resized" in captured.err and "step  1" in captured.out
     assert read_run(tmp_path / "run").steps == 2
+
+
+def test_bench_command_runs_a_subset_and_reports_threads(tmp_path, capsys):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert main(["bench", "--task", "ball", "--episodes", "1", "--steps", "2", "--controllers", "centroid_p",
+                     "--threads", "1", "--out", str(tmp_path / "b")]) == 0
+    finally:
+        torch.set_num_threads(before)
+    out = capsys.readouterr().out
+    assert "torch threads: 1" in out and "proportional centroid (not in the paper)" in out
+    results = json.loads((tmp_path / "b" / "results.json").read_text())
+    check_schema(results, "ball", 1, ("centroid_p",))
+    assert main(["bench", "--task", "ball", "--threads", "0", "--out", str(tmp_path / "c")]) == 2

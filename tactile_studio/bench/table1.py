@@ -1,11 +1,17 @@
 """The paper's Table 1 and Figs. 5-6 on the simulated rig: tactile MPC vs the centroid baseline.
 
+The controllers: ``mpc`` (tactile MPC), ``centroid`` (the paper's baseline: a fixed, tuned
+step length along the centroid error; the issue's targets compare MPC with this one) and
+``centroid_p`` (the proportional centroid controller, a stronger baseline that is *not in
+the paper*, reported as an extra row).
+
 Per episode ``i`` of a task (seeds are lists, so every stream is independent)::
 
     goal   = make_goal(rig, default_rng([seed, i, 0]))     a reset, a press, random moves
     start  = default_rng([seed, i, 1])                      a fresh Generator per controller:
                                                             the same reset, jitter and depth
-    for controller in (mpc, centroid): run_episode(...)     20 steps, then scored
+    for controller in (mpc, centroid, centroid_p):          20 steps, then scored
+        run_episode(...)
     CEM    = default_rng([seed, i, 2])
 
 Metrics (from the simulator's true indentation maps): L2 (mm) between the pressure
@@ -25,6 +31,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from tactile_studio.bench.goals import GoalConfig, make_goal
 from tactile_studio.bench.plots import threshold_plot, write_png
@@ -35,10 +42,11 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig import SIM_TASKS, open_rig
 
-CONTROLLERS = ("mpc", "centroid")
+CONTROLLERS = ("mpc", "centroid", "centroid_p")
 PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centroid": 8.86},
          "die": {"mpc": 0.866, "centroid": 0.466}}  # Table 1: median L2 mm (ball, stick), success (die)
-LABELS = {"mpc": "tactile MPC", "centroid": "centroid baseline"}
+LABELS = {"mpc": "tactile MPC", "centroid": "centroid baseline (paper: fixed step)",
+          "centroid_p": "proportional centroid (not in the paper)"}
 
 
 @dataclass(frozen=True)
@@ -51,7 +59,8 @@ class BenchConfig:
     controllers: tuple[str, ...] = CONTROLLERS
     run: RunConfig = field(default_factory=RunConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
-    centroid_gain_mm_per_px: float | None = None  # None: the tuned per-task constant (centroid.TASK_GAINS)
+    centroid_step_mm: float | None = None  # centroid: signed step (sign * step_mm); None: centroid.TASK_STEPS
+    centroid_gain_mm_per_px: float | None = None  # centroid_p: gain; None: the tuned centroid.TASK_GAINS
     goals: GoalConfig = field(default_factory=GoalConfig)
     save_runs: bool = True
 
@@ -63,6 +72,10 @@ class BenchConfig:
         bad = set(self.controllers) - set(CONTROLLERS)
         if bad or not self.controllers:
             raise ConfigError(f"BenchConfig.controllers must be some of {CONTROLLERS}, got {self.controllers!r}")
+        if self.centroid_step_mm is not None and not (math.isfinite(self.centroid_step_mm)
+                                                      and self.centroid_step_mm != 0):
+            raise ConfigError(f"BenchConfig.centroid_step_mm must be a non-zero signed length, "
+                              f"got {self.centroid_step_mm!r}")
 
 
 Progress = Callable[[str, int, str, RunRecord], None]  # (task, episode, controller, record)
@@ -82,9 +95,20 @@ def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Gener
         if predictor is None:
             raise ConfigError("the MPC controller needs a predictor (--model)")
         return TactileMPC(predictor, cfg.mpc, rng=rng, task=cfg.task)
-    gain = cfg.centroid_gain_mm_per_px
-    return CentroidController(CentroidConfig.for_task(cfg.task) if gain is None
-                              else CentroidConfig(gain_mm_per_px=gain))
+    return CentroidController(centroid_config(name, cfg))
+
+
+def centroid_config(name: str, cfg: BenchConfig) -> CentroidConfig:
+    """The config of ``centroid`` (fixed step) or ``centroid_p`` (proportional) for ``cfg``'s task."""
+    if name == "centroid":
+        step = cfg.centroid_step_mm
+        over = {} if step is None else {"sign": 1 if step > 0 else -1, "step_mm": abs(step)}
+        return CentroidConfig.for_task(cfg.task, mode="fixed", **over)
+    if name == "centroid_p":
+        gain = cfg.centroid_gain_mm_per_px
+        over = {} if gain is None else {"gain_mm_per_px": gain}
+        return CentroidConfig.for_task(cfg.task, mode="proportional", **over)
+    raise ConfigError(f"no centroid controller named {name!r}")
 
 
 def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: str = "",
@@ -148,10 +172,18 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: list[float],
         "date": _dt.date.today().isoformat(),
         "paper": PAPER[cfg.task],
         "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "horizon": cfg.mpc.horizon_for(cfg.task),
-                   "centroid_gain_mm_per_px": CentroidConfig.for_task(cfg.task).gain_mm_per_px
-                   if cfg.centroid_gain_mm_per_px is None else cfg.centroid_gain_mm_per_px,
+                   "centroid": _centroid_summary("centroid", cfg), "centroid_p": _centroid_summary("centroid_p", cfg),
+                   "torch_threads": torch.get_num_threads(),
                    "goals": asdict(cfg.goals)},
     }
+
+
+def _centroid_summary(name: str, cfg: BenchConfig) -> dict:
+    c = centroid_config(name, cfg)
+    if c.mode == "fixed":
+        return {"mode": "fixed", "sign": c.sign, "step_mm": c.step_mm, "deadband_px": c.deadband_px}
+    return {"mode": "proportional", "gain_mm_per_px": c.gain_mm_per_px, "max_step_mm": c.max_step_mm,
+            "deadband_px": c.deadband_px}
 
 
 def _percentile(values: list[float | None], q: float) -> float | None:
@@ -184,6 +216,10 @@ def table_markdown(all_results: list[dict]) -> str:
             else:
                 cells.append(_fmt(c["median_l2_mm"], ".2f"))
         lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    if "centroid_p" in names:
+        lines.append("")
+        lines.append("The proportional centroid controller (step = gain x centroid error) is a stronger baseline "
+                     "than the paper's (a fixed, tuned step length along the error); it is not in the paper.")
     lines.append("")
     lines.append("| task | controller | median L2 [mm] | p90 L2 [mm] | median MSE | episodes |")
     lines.append("|---|---|---|---|---|---|")

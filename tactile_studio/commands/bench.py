@@ -17,22 +17,31 @@ def register(sub: argparse._SubParsersAction) -> None:
         "bench",
         help="reproduce Table 1: tactile MPC vs the centroid baseline on the simulated rig",
         description="For each episode, make a goal as a user would (press, random in-contact moves, "
-        "capture), reset to another random start, and run both controllers on it; write "
-        "results.json, table1.md, fig_l2.png, fig_mse.png and every run under runs/.",
+        "capture), reset to another random start, and run every controller on it: tactile MPC, the "
+        "paper's fixed-step centroid baseline and (an extra row, not in the paper) the proportional "
+        "centroid controller; write results.json, table1.md, fig_l2.png, fig_mse.png and every run "
+        "under runs/.",
     )
     p.add_argument("--task", choices=[*TASKS, "all"], default="ball")
     p.add_argument("--episodes", type=int, default=30, help="trials per task (default 30, as the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="output directory (must not exist yet)")
     p.add_argument("--model", default=None, help="predictor name or checkpoint (default: the task's bundled model)")
-    p.add_argument("--controllers", default="mpc,centroid", help="comma-separated: mpc, centroid (default both)")
+    p.add_argument("--controllers", default="mpc,centroid,centroid_p",
+                   help="comma-separated subset of: mpc, centroid (the paper's fixed-step baseline), centroid_p "
+                   "(proportional, not in the paper) (default all three)")
     p.add_argument("--steps", type=int, default=20, help="control steps per episode (default 20)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100, paper text)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
     p.add_argument("--tune-centroid", action="store_true",
-                   help="instead: grid-search the baseline's gain on held-out goals and print the scores")
+                   help="instead: grid-search the baseline's step length (fixed) and/or gain (proportional) "
+                   "on held-out goals and print the scores")
+    p.add_argument("--tune-mode", choices=("fixed", "proportional", "both"), default="both",
+                   help="with --tune-centroid: which centroid mode to tune (default both)")
     p.set_defaults(func=run)
 
 
@@ -57,10 +66,14 @@ def run(args: argparse.Namespace) -> int:
     if args.tune_centroid:
         return _tune(args, tasks)
     from tactile_studio.bench.table1 import load_model, run_bench, table_markdown
+    from tactile_studio.control.mpc import set_threads
 
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be at least 1, got {args.threads}")
     if args.out.exists() and any(args.out.iterdir()):
         raise ConfigError(f"{args.out} already holds files; choose a new --out")
     base = _config(args)
+    threads = set_threads(args.threads)
     bar = tqdm(total=len(tasks) * base.episodes * len(base.controllers), unit="run", dynamic_ncols=True,
                file=sys.stdout)
 
@@ -74,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     print(table_markdown(results))
+    print(f"torch threads: {threads}")
     for r in results:
         s = r["replan_s"]
         if s["median"] is not None:
@@ -89,15 +103,22 @@ def _tune(args: argparse.Namespace, tasks: list[str]) -> int:
     from tactile_studio.bench.tune_centroid import tune_centroid
     from tactile_studio.control.episode import RunConfig
 
-    report = {}
+    modes = ("fixed", "proportional") if args.tune_mode == "both" else (args.tune_mode,)
+    unit = {"fixed": "signed step [mm]", "proportional": "gain [mm/px]"}
+
+    def show(s):
+        l2 = "n/a" if s.median_l2_mm is None else f"{s.median_l2_mm:8.3f}"
+        rate = "" if s.success_rate is None else f"  {100 * s.success_rate:.0f} %"
+        print(f"  {s.value:+6.2f}  {l2}  {s.median_mse:.5f}{rate}", flush=True)
+
+    report: dict = {}
     for task in tasks:
-        print(f"{task}: gain [mm/px]  median L2 [mm]  success")
-        best, scores = tune_centroid(task, episodes=args.episodes, seed=args.seed, run_cfg=RunConfig(steps=args.steps),
-                                     progress=lambda s: print(
-                                         f"  {s.gain_mm_per_px:+6.2f}  {'n/a' if s.median_l2_mm is None else f'{s.median_l2_mm:8.3f}'}"
-                                         f"  {'' if s.success_rate is None else f'{100 * s.success_rate:.0f} %'}"))
-        print(f"{task}: best gain {best:+.2f} mm/px")
-        report[task] = {"best": best, "scores": [dataclasses.asdict(s) for s in scores]}
+        for mode in modes:
+            print(f"{task} ({mode}): {unit[mode]}  median L2 [mm]  median MSE  success", flush=True)
+            best, scores = tune_centroid(task, mode=mode, episodes=args.episodes, seed=args.seed,
+                                         run_cfg=RunConfig(steps=args.steps), progress=show)
+            print(f"{task} ({mode}): best {unit[mode]} {best.value:+.2f}", flush=True)
+            report.setdefault(task, {})[mode] = {"best": best.value, "scores": [dataclasses.asdict(s) for s in scores]}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "centroid_tuning.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {args.out / 'centroid_tuning.json'}")

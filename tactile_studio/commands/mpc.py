@@ -22,11 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=("mpc", "centroid"), default="mpc")
+    p.add_argument("--controller", choices=("mpc", "centroid", "centroid_p"), default="mpc",
+                   help="mpc (default), centroid (the paper's fixed-step baseline) or centroid_p "
+                   "(proportional centroid controller, not in the paper)")
     p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
     p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None,
                    help="run directory to create (default recordings/runs/<date-time>_<controller>)")
@@ -43,8 +47,9 @@ def build_controller(args: argparse.Namespace, task: str | None):
     from tactile_studio.control.centroid import CentroidConfig, CentroidController
     from tactile_studio.control.mpc import MPCConfig, TactileMPC
 
-    if args.controller == "centroid":
-        return CentroidController(CentroidConfig.for_task(task))
+    if args.controller in ("centroid", "centroid_p"):
+        mode = "fixed" if args.controller == "centroid" else "proportional"
+        return CentroidController(CentroidConfig.for_task(task, mode=mode))
     from tactile_studio.bench.table1 import load_model
 
     predictor = load_model(args.model or task or "ball")
@@ -60,10 +65,13 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from tactile_studio.control.episode import RunConfig, goal_from_file, run_episode, write_run
+    from tactile_studio.control.mpc import set_threads
     from tactile_studio.rig import open_rig
 
     if args.steps < 1:
         raise ConfigError(f"--steps must be at least 1, got {args.steps}")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be at least 1, got {args.threads}")
     out = args.out or Path("recordings/runs") / f"{_dt.datetime.now():%Y%m%d-%H%M%S}_{args.controller}"
     if out.exists():
         raise ConfigError(f"{out} already exists; runs are never overwritten")
@@ -72,6 +80,8 @@ def run(args: argparse.Namespace) -> int:
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
         controller = build_controller(args, rig.task)
+        if args.controller == "mpc":
+            print(f"torch threads: {set_threads(args.threads)}")
 
         def on_step(step, answer, frame):
             a = answer.action_mm

@@ -2,21 +2,31 @@
 
 Pressure centre = the centroid of the squared difference to a blank (no-contact) frame
 (:func:`tactile_studio.rig.images.pressure_centroid_px`), computed on the 48x64 model
-image for the goal and for the current frame alike. Each step the sensor moves by::
+image for the goal and for the current frame alike. With ``error = goal_centroid -
+current_centroid`` (model pixels, x right, y up), each step the sensor moves in x/y by:
 
-    action_xy_mm = gain_mm_per_px * (goal_centroid - current_centroid)   (x right, y up)
+- ``mode="fixed"`` (the paper's baseline, the default): a fixed length along the unit
+  vector, ``sign * step_mm * error / |error|``. The paper: "the baseline commands an
+  action along the vector from the current estimated contact position to its estimated
+  position in the goal image. The step length is tuned to achieve the maximum control
+  performance."
+- ``mode="proportional"`` (a stronger variant, not in the paper): ``gain_mm_per_px *
+  error``, clipped to ``max_step_mm`` in length; it slows down near the goal instead of
+  stepping over it.
 
-clipped to ``max_step_mm`` in length, with z held (the runner's depth band keeps the
-contact). The image axes follow the sensor convention of docs/architecture.md: columns
-grow with +x, rows with -y.
+Either way z is held (the runner's depth band keeps the contact), the sensor stays put
+inside ``deadband_px`` of the goal centroid, and it moves ``search_dz_mm`` down when no
+contact is visible. The image axes follow the sensor convention of docs/architecture.md:
+columns grow with +x, rows with -y.
 
-How the contact moves in the image when the sensor moves differs per task, so the gain is
-a signed per-task constant: a ball rolling under the gel moves half as far as the sensor
-in the world, i.e. its contact moves *opposite* to the sensor in the image at half the
-sensor's speed (gain about -1 mm per model pixel of 0.5 mm); the stick cap is dragged
-along with the sensor and slips, so its contact also moves opposite but faster. The
-constants in :data:`TASK_GAINS` were chosen by a grid search over the gain on held-out
-goals (``tactile-studio bench --tune-centroid``; see docs/control.md for the numbers).
+How the contact moves in the image when the sensor moves differs per task, so the
+direction is a signed per-task constant: a ball rolling under the gel moves half as far
+as the sensor in the world, i.e. its contact moves *opposite* to the sensor in the image
+at half the sensor's speed (gain about -1 mm per model pixel of 0.5 mm); the stick cap is
+dragged along with the sensor and slips, so its contact also moves opposite. The
+constants in :data:`TASK_STEPS` (fixed: sign and step length) and :data:`TASK_GAINS`
+(proportional) were chosen by grid searches on held-out goals (``tactile-studio bench
+--tune-centroid [--mode fixed|proportional]``; see docs/control.md for the numbers).
 """
 
 from __future__ import annotations
@@ -32,36 +42,62 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import pressure_centroid_px, to_model_image
 
-# Signed sensor displacement (mm) per model pixel of centroid error; from the tuning grid
-# on held-out goals (docs/control.md). Negative: the contact moves opposite to the sensor.
+MODES = ("fixed", "proportional")
+# mode="fixed": (sign, step length in mm) per task, from the grid on held-out goals
+# (docs/control.md). Sign -1: the sensor moves against the image error (the contact moves
+# opposite to the sensor).
+TASK_STEPS: dict[str, tuple[int, float]] = {"ball": (-1, 0.5), "stick": (-1, 0.5), "die": (-1, 0.5)}
+STEP_GRID = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)  # mm, tried with both signs by --tune-centroid
+# mode="proportional": signed sensor displacement (mm) per model pixel of centroid error;
+# from the grid on held-out goals (docs/control.md).
 TASK_GAINS = {"ball": -1.0, "stick": -0.5, "die": -0.25}
 GAIN_GRID = (-2.0, -1.5, -1.0, -0.75, -0.5, -0.25, 0.25, 0.5, 1.0)  # what --tune-centroid tries
+NAMES = {"fixed": "centroid", "proportional": "centroid_p"}  # the controller's name in runs and the benchmark
 
 
 @dataclass(frozen=True)
 class CentroidConfig:
     """The baseline's settings."""
 
-    gain_mm_per_px: float = -1.0  # signed step length per pixel of error (see TASK_GAINS)
+    mode: str = "fixed"  # "fixed": the paper's fixed step length; "proportional": gain * error
+    step_mm: float = 0.5  # fixed: the x/y step length (see TASK_STEPS)
+    sign: int = -1  # fixed: +1 moves the sensor along the image error, -1 against it
+    gain_mm_per_px: float = -1.0  # proportional: signed step length per pixel of error (see TASK_GAINS)
     max_step_mm: float = 6.0  # longest x/y step, the data's action bound
     deadband_px: float = 0.25  # closer than this to the goal centroid: stay
     floor_frac: float = 0.1  # energy below this fraction of the peak is ignored (sensor noise)
     search_dz_mm: float = -0.2  # no contact visible: move down this much to find it again
 
     def __post_init__(self) -> None:
-        for name in ("gain_mm_per_px", "max_step_mm", "deadband_px", "floor_frac", "search_dz_mm"):
+        if self.mode not in MODES:
+            raise ConfigError(f"CentroidConfig.mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        for name in ("step_mm", "gain_mm_per_px", "max_step_mm", "deadband_px", "floor_frac", "search_dz_mm"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"CentroidConfig.{name} must be a finite number, got {v!r}")
+        if self.sign not in (-1, 1) or isinstance(self.sign, bool):
+            raise ConfigError(f"CentroidConfig.sign must be +1 or -1, got {self.sign!r}")
+        if self.step_mm <= 0:
+            raise ConfigError(f"CentroidConfig.step_mm must be positive, got {self.step_mm!r}")
         if self.max_step_mm <= 0:
             raise ConfigError(f"CentroidConfig.max_step_mm must be positive, got {self.max_step_mm!r}")
         if not 0 <= self.floor_frac < 1:
             raise ConfigError(f"CentroidConfig.floor_frac must be in [0, 1), got {self.floor_frac!r}")
 
     @classmethod
-    def for_task(cls, task: str | None, **overrides) -> CentroidConfig:
-        """The tuned config of a task (ball, stick, die); unknown tasks get the ball's."""
-        return cls(gain_mm_per_px=TASK_GAINS.get(task or "", TASK_GAINS["ball"]), **overrides)
+    def for_task(cls, task: str | None, mode: str = "fixed", **overrides) -> CentroidConfig:
+        """The tuned config of a task (ball, stick, die) in ``mode``; unknown tasks get the ball's."""
+        if mode == "fixed":
+            sign, step = TASK_STEPS.get(task or "", TASK_STEPS["ball"])
+            tuned = {"sign": sign, "step_mm": step}
+        else:
+            tuned = {"gain_mm_per_px": TASK_GAINS.get(task or "", TASK_GAINS["ball"])}
+        return cls(mode=mode, **{**tuned, **overrides})
+
+    @property
+    def name(self) -> str:
+        """``centroid`` (fixed, the paper's baseline) or ``centroid_p`` (proportional)."""
+        return NAMES[self.mode]
 
 
 def centroid_xy_px(frame: np.ndarray, background: np.ndarray, floor_frac: float) -> np.ndarray | None:
@@ -74,16 +110,16 @@ def centroid_xy_px(frame: np.ndarray, background: np.ndarray, floor_frac: float)
 
 
 class CentroidController:
-    """Move along (goal pressure centre - current pressure centre), scaled by a signed gain.
+    """Move along (goal pressure centre - current pressure centre): a fixed signed step
+    length (the paper's) or a signed gain times the error (proportional).
 
     Args:
-        config: the gain and limits (see :meth:`CentroidConfig.for_task`).
+        config: the mode, its tuned constants and the limits (see :meth:`CentroidConfig.for_task`).
     """
-
-    name = "centroid"
 
     def __init__(self, config: CentroidConfig | None = None):
         self.config = config or CentroidConfig()
+        self.name = self.config.name
         self._goal_xy: np.ndarray | None = None
         self._background: np.ndarray | None = None
 
@@ -98,6 +134,21 @@ class CentroidController:
             raise ConfigError("the goal image shows no contact (it equals the no-contact background), so "
                               "it has no pressure centre to move toward")
 
+    def step_xy_mm(self, error_px: np.ndarray) -> np.ndarray:
+        """(2,) the x/y sensor step for a centroid error (goal - current, px, x right, y up)."""
+        cfg = self.config
+        dist = float(np.linalg.norm(error_px))
+        if dist < cfg.deadband_px:
+            return np.zeros(2)
+        if cfg.mode == "fixed":
+            step = cfg.sign * min(cfg.step_mm, cfg.max_step_mm) * error_px / dist
+        else:
+            step = cfg.gain_mm_per_px * error_px
+            length = float(np.linalg.norm(step))
+            if length > cfg.max_step_mm:
+                step = step * (cfg.max_step_mm / length)
+        return np.asarray(step, dtype=float)
+
     def act(self, obs: Observation) -> ControlStep:
         """One step toward the goal's pressure centre."""
         if self._goal_xy is None or self._background is None:
@@ -110,10 +161,7 @@ class CentroidController:
             return ControlStep(action_mm=np.array([0.0, 0.0, cfg.search_dz_mm]), replan_s=time.perf_counter() - t0,
                                info={"centroid_px": None, "goal_centroid_px": self._goal_xy.tolist()})
         error = self._goal_xy - here  # (2,) px, x right, y up
-        dist = float(np.linalg.norm(error))
-        step = np.zeros(2) if dist < cfg.deadband_px else cfg.gain_mm_per_px * error
-        length = float(np.linalg.norm(step))
-        if length > cfg.max_step_mm:
-            step *= cfg.max_step_mm / length
-        return ControlStep(action_mm=np.array([step[0], step[1], 0.0]), cost=dist, replan_s=time.perf_counter() - t0,
+        step = self.step_xy_mm(error)
+        return ControlStep(action_mm=np.array([step[0], step[1], 0.0]), cost=float(np.linalg.norm(error)),
+                           replan_s=time.perf_counter() - t0,
                            info={"centroid_px": here.tolist(), "goal_centroid_px": self._goal_xy.tolist()})

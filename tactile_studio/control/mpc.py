@@ -23,6 +23,7 @@ The predictor is anything with the interface of ``tactile_studio.model`` (see do
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -39,6 +40,26 @@ TASK_HORIZON = {"ball": 15, "stick": 15, "die": 18}  # H of the authors' configs
 TASK_SAMPLES = {"ball": 400, "stick": 200, "die": 200}  # the authors' configs; the paper text says 100
 
 
+def default_threads(cpu_count: int | None = None) -> int:
+    """Torch intra-op threads for planning: 1 on a machine with <= 2 cores, else half the cores.
+
+    On a 2-core machine shared with other work, two intra-op threads fighting the other
+    processes made one rollout 6x slower (810 ms vs 141 ms for 100 samples x 15 steps).
+    """
+    n = os.cpu_count() if cpu_count is None else cpu_count
+    n = n or 1
+    return 1 if n <= 2 else n // 2
+
+
+def set_threads(threads: int | None = None) -> int:
+    """``torch.set_num_threads`` to ``threads`` (None: :func:`default_threads`); returns the count set."""
+    n = default_threads() if threads is None else threads
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"the torch thread count must be a positive integer, got {n!r}")
+    torch.set_num_threads(n)
+    return n
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """Tactile MPC settings (defaults: the paper and the authors' code)."""
@@ -47,7 +68,9 @@ class MPCConfig:
     action_repeat: int = 3  # each planned action is held this many steps, as in the data
     # The paper's CEM (3 x 100, 10 elites, full covariance, 1.5-std truncation) but a smaller
     # initial std: with std 1 (= the data's ~3.5 mm per step) the 15-step samples random-walk
-    # the contact ~20 mm and the pixel cost goes flat; 0.5 on held-out goals (docs/control.md).
+    # the contact ~20 mm and the pixel cost goes flat; 0.5 on held-out goals, with the fake
+    # predictor and with the bundled ball model (median L2 0.44 mm vs 0.57 at 0.3 and 0.78 at
+    # 1.0 on 6 goals; docs/control.md).
     cem: CEMConfig = field(default_factory=lambda: CEMConfig(init_std=0.5))
     last_frame_weight: float = 10.0  # authors' code: the final predicted frame counts 10x
     zero_first_action: bool = True  # authors: the first control step sends a zero action
