@@ -196,3 +196,62 @@ def test_stop_halts_a_running_job_and_locks_the_stage(studio, page):
                                                                                             timeout=WAIT_MS)
     page.get_by_role("button", name="-X", exact=True).click()
     wait_until(lambda: abs(readout(page)[0] - (x0 - 1.0)) < 0.05, what="x to move after Unlock")
+
+
+def _set_number(page, label: str, value) -> None:
+    box = page.get_by_label(label, exact=True)
+    box.fill(str(value))
+    box.press("Enter")
+
+
+def _start_mpc(page, steps: int, samples: int = 20, iterations: int = 1) -> None:
+    page.get_by_role("tab", name="Jobs").click()
+    _set_number(page, "Control steps", steps)
+    _set_number(page, "CEM samples", samples)
+    _set_number(page, "CEM iterations", iterations)
+    page.get_by_role("button", name="Run MPC").click()
+
+
+def test_run_mpc_shows_a_film_strip_and_the_run_in_review(studio, page):
+    from tactile_studio.control.episode import list_runs, read_run
+
+    assert studio.state.active_goal == "goal-001"  # captured above
+    _start_mpc(page, 3)
+    strip = image_after(page, "Film strip (live)")
+    playwright_api.expect(strip).to_be_visible(timeout=60_000)
+    assert wait_until(lambda: strip.get_attribute("src"), what="a film strip image")
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text("done", timeout=60_000)
+    assert "3 steps, final image MSE" in job_status(page)
+    runs = list_runs(studio.state.runs_dir)
+    assert len(runs) == 1 and runs[0].name.startswith("mpc-")
+    record = read_run(runs[0])
+    assert record.steps == 3 and record.controller == "mpc" and "predictions" in record.arrays
+    page.get_by_role("tab", name="Review").click()
+    page.get_by_label("Recording").click()
+    page.get_by_role("option", name=f"run: {runs[0].name}").click()
+    playwright_api.expect(page.locator("li", has_text="final image MSE").first).to_be_visible(timeout=WAIT_MS)
+    shot(page, "studio_review_run.png")
+
+
+def test_stop_during_mpc_cancels_it_and_locks_the_stage(studio, page):
+    from tactile_studio.control.episode import list_runs, read_run
+
+    _start_mpc(page, 200)  # far more than it will run: STOP ends it
+    # a few steps in, the strip shows goal | now | the plan's frames over the real frames so far
+    wait_until(lambda: re.match(r"step ([4-9]|\d\d+)/200", studio.runner.status.progress.get("text", "")),
+               timeout_s=60, what="the MPC run to reach step 4")
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text(re.compile(r"step \d+/200"),
+                                                                                   timeout=WAIT_MS)
+    image_after(page, "Film strip (live)").wait_for()
+    page.locator("p", has_text="Job:").first.scroll_into_view_if_needed()  # the tab scrolled to Run MPC
+    shot(page, "studio_mpc.png")
+    page.get_by_role("button", name="STOP").click()
+    playwright_api.expect(page.locator("p", has_text="Job:").first).to_contain_text("cancelled", timeout=60_000)
+    assert studio.runner.status.state == "cancelled"
+    assert studio.state.rig.stage.state == "locked"
+    playwright_api.expect(page.locator("p", has_text="Position:").first).to_contain_text("LOCKED", timeout=WAIT_MS)
+    runs = [r for r in list_runs(studio.state.runs_dir) if read_run(r).info.get("cancelled")]
+    assert len(runs) == 1 and read_run(runs[0]).steps < 200  # the stopped run is kept, marked cancelled
+    page.get_by_role("button", name="Unlock").click()
+    playwright_api.expect(page.locator("p", has_text="Position:").first).not_to_contain_text("LOCKED",
+                                                                                            timeout=WAIT_MS)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tactile_studio.cli import STUDIO_PREFIX, build_parser, main
-from tactile_studio.errors import RecordingError
+from tactile_studio.errors import ConfigError, RecordingError, TactileStudioError
 from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.app import PortBusyError, Studio, StudioConfig, check_port_free, host_warning
@@ -183,7 +183,7 @@ def test_collect_job_writes_a_dataset_the_review_panel_reads(tmp_path):
     assert strip.dtype == np.uint8 and "episode 0" in caption
 
 
-def test_unwired_jobs_are_disabled_with_a_hint(monkeypatch):
+def test_job_hints_follow_the_packages(monkeypatch):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a: None if name in ("tactile_studio.model", "tactile_studio.control") else real(name, *a))
@@ -191,10 +191,121 @@ def test_unwired_jobs_are_disabled_with_a_hint(monkeypatch):
     assert job_defs.mpc_unavailable() == job_defs.MODEL_HINT
     assert job_defs.centroid_unavailable() == job_defs.CONTROL_HINT
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
-    assert "make_mpc_job" in job_defs.mpc_unavailable()  # the packages exist, the job is not wired yet
-    assert job_defs.train_unavailable() is None  # training is wired
-    with pytest.raises(NotImplementedError, match="make_mpc_job"):
-        job_defs.make_mpc_job(None, None, None, steps=1, cem_samples=8, cem_iters=1, run_dir=None)
+    assert job_defs.train_unavailable() is None and job_defs.mpc_unavailable() is None
+    assert job_defs.centroid_unavailable() is None  # every job is wired
+
+    @job_defs.not_wired
+    def placeholder():
+        pass
+
+    assert "placeholder" in job_defs._wiring_hint(placeholder)
+
+
+# -- MPC and the centroid baseline on the studio's rig ------------------------------------------------
+@pytest.fixture
+def pressed_rig(tmp_path):
+    """sim:ball pressed into the ball, and a goal captured there (as the Goals tab does)."""
+    from tactile_studio.control.episode import RigSession, RunConfig
+
+    rig = open_rig("sim:ball")
+    RigSession(rig, RunConfig()).start(np.random.default_rng(3))
+    goal = GoalStore(tmp_path / "goals").save(rig.sensor.read(), position_mm=rig.stage.position_mm, rig=rig.spec)
+    yield rig, tmp_path / "goals" / f"{goal.name}.png"
+    rig.close()
+
+
+def _run_job(job, lock=None, on_progress=None):
+    runner = JobRunner(lock)
+    reports = []
+
+    def listen(status):
+        if status.running and status.progress and (not reports or reports[-1] is not status.progress):
+            reports.append(status.progress)
+            if on_progress is not None:
+                on_progress(status.progress)
+
+    runner.subscribe(listen)
+    runner.submit(job)
+    return runner.wait(60), reports
+
+
+def test_mpc_job_runs_on_the_rig_and_writes_a_run_review_reads(pressed_rig, tmp_path):
+    from tactile_studio.control.episode import read_run
+    from tactile_studio.studio.review import run_view
+
+    rig, goal_path = pressed_rig
+    lock = HardwareLock()
+    job = job_defs.make_mpc_job(rig, goal_path, None, steps=2, cem_samples=10, cem_iters=1,
+                                run_dir=tmp_path / "runs" / "mpc-1", seed=0)
+    assert job.uses_hardware and job.kind == "mpc" and "ball" in job.name
+    owners = []
+    status, reports = _run_job(job, lock, on_progress=lambda p: owners.append(lock.owner))
+    assert status.state == "done", status.error
+    assert set(owners) == {job.name} and lock.owner is None  # jogs were refused while it ran
+    steps = [r for r in reports if r.get("text", "").startswith("step ")]
+    assert len(steps) == 2 and all(r["strip"].dtype == np.uint8 for r in steps)
+    # step 0 sends the zero action (no plan); step 1 shows goal | now | plan frames, over the real frames
+    assert steps[1]["strip"].shape[1] > steps[0]["strip"].shape[1]
+    assert status.result["run"].endswith("mpc-1") and status.result["steps"] == 2
+    record = read_run(tmp_path / "runs" / "mpc-1")
+    assert record.controller == "mpc" and record.steps == 2 and not record.info["cancelled"]
+    assert record.arrays["predictions"].shape[1] == 15 and record.info["seed"] == 0  # H = 15 (ball)
+    assert [e.label for e in list_entries(tmp_path / "datasets", tmp_path / "runs")] == ["run: mpc-1"]
+    image, text = run_view(tmp_path / "runs" / "mpc-1")
+    assert image.dtype == np.uint8 and "final image MSE" in text and "step 1" in text
+    # a second run started within the same second does not collide with the first
+    again = job_defs.make_mpc_job(rig, goal_path, "bundled", steps=1, cem_samples=10, cem_iters=1,
+                                  run_dir=tmp_path / "runs" / "mpc-1", seed=1)
+    assert _run_job(again)[0].result["run"].endswith("mpc-1-2")
+
+
+def test_centroid_job_and_stop_between_steps(pressed_rig, tmp_path):
+    from tactile_studio.control.episode import read_run
+
+    rig, goal_path = pressed_rig
+    job = job_defs.make_centroid_job(rig, goal_path, steps=2, run_dir=tmp_path / "runs" / "c-1", seed=0)
+    assert job.uses_hardware and job.kind == "centroid"
+    status, reports = _run_job(job)
+    assert status.state == "done", status.error
+    assert read_run(tmp_path / "runs" / "c-1").controller == "centroid"
+    assert reports[-1]["plot"]["x"] == [0, 1] and "wrote runs/c-1" in reports[-1]["text"]
+
+    # STOP after the first step: the stage halts and locks, the run ends cancelled and is kept
+    state = StudioState(rig, tmp_path / "ws")
+    runner = JobRunner(state.hardware)
+    state.cancel_jobs = runner.cancel
+    try:
+        stopped = []
+
+        def stop_once(status):
+            if status.running and status.progress.get("text", "").startswith("step 1/") and not stopped:
+                stopped.append(True)
+                state.emergency_stop()
+
+        runner.subscribe(stop_once)
+        runner.submit(job_defs.make_centroid_job(rig, goal_path, steps=50, run_dir=tmp_path / "runs" / "c-2", seed=0))
+        status = runner.wait(60)
+        assert status.state == "cancelled" and rig.stage.state == "locked", status.error
+        record = read_run(tmp_path / "runs" / "c-2")
+        assert record.info["cancelled"] and record.steps <= 2
+        with pytest.raises(TactileStudioError, match="Unlock"):  # no run starts on a stopped stage
+            job_defs.make_centroid_job(rig, goal_path, steps=2, run_dir=tmp_path / "runs" / "c-3")
+    finally:
+        state.close()
+
+
+def test_mpc_model_choices(tmp_path):
+    assert job_defs.model_choices(tmp_path / "none") == ["bundled"]
+    (tmp_path / "trained").mkdir()
+    (tmp_path / "trained" / "model.pt").write_bytes(b"")
+    (tmp_path / "empty").mkdir()
+    assert job_defs.model_choices(tmp_path) == ["bundled", "trained"]
+    assert job_defs.resolve_mpc_model(None, "ball") == "ball" == job_defs.resolve_mpc_model("bundled", "ball")
+    assert job_defs.resolve_mpc_model(tmp_path / "trained", "ball") == tmp_path / "trained"
+    with pytest.raises(ConfigError, match="train one"):
+        job_defs.resolve_mpc_model(tmp_path / "empty", "ball")
+    with pytest.raises(ConfigError, match="no bundled model"):
+        job_defs.resolve_mpc_model(None, "cube")
 
 
 def test_training_job_trains_and_reports_a_loss_curve(tmp_path):

@@ -14,21 +14,30 @@ key             meaning
 ``plot``        optional ``{"title", "x", "y"}``: a live curve (loss, cost per step)
 ==============  ============================================================
 
-Training, MPC and the centroid baseline are placeholders until their packages land:
-fill in :func:`make_train_job` (issue 5), :func:`make_mpc_job` and
-:func:`make_centroid_job` (issue 6) and drop their ``@not_wired`` line; the panel already
-calls them with these arguments, and enables the button once the package exists and the
-function is no longer marked.
+A job function still marked ``@not_wired`` is a placeholder: the panel keeps its button
+disabled with a hint until the package it needs exists and the mark is gone. Every job
+is wired now (collection, training, MPC, the centroid baseline).
 """
 
 from __future__ import annotations
 
 import contextlib
 import importlib.util
+import logging
+import math
+import os
+import secrets
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
+from tactile_studio.errors import ConfigError, TactileStudioError
 from tactile_studio.studio.jobs import Job
+
+log = logging.getLogger(__name__)
 
 TRAIN_HINT = "needs tactile_studio.model: see issue 5"
 MODEL_HINT = "needs a trained model: see issue 5"
@@ -134,26 +143,308 @@ def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int, config: st
     return Job(name=f"train {config} on {Path(dataset_dir).name}", run=run, uses_hardware=False, kind="train")
 
 
-@not_wired
-def make_mpc_job(rig, goal_path: Path, model_dir: Path, *, steps: int, cem_samples: int, cem_iters: int,
-                 run_dir: Path) -> Job:
-    """Tactile MPC toward the active goal on the studio's own rig (issue 6).
+BUNDLED = "bundled"  # the Jobs panel's model choice: the bundled model of the rig's task
+LIVE_COLS = 5  # tiles per row of the live strip (it is shown at the panel's width)
+LIVE_ACTUAL_FRAMES = LIVE_COLS  # the real frames so far: the newest row of them
 
-    To wire it: return ``Job("MPC ...", run, uses_hardware=True, kind="mpc")`` (the runner
-    then holds the hardware lock, so jogs are refused); ``run(progress, cancel)`` loads the
-    goal (``control.episode.goal_from_file``), builds the MPC controller with the model in
-    ``model_dir`` and the CEM settings, calls ``control.episode.run_episode(rig, controller,
-    goal, config=RunConfig(steps=steps), rng=..., progress=..., cancel=cancel)``, writes
-    ``run_dir`` with ``write_run`` and, every step, reports ``{"fraction", "text", "strip":
-    strips.film_strip(goal, frame, predicted_frames), "plot": {"title": "cost", "x": steps,
-    "y": costs}}``. The Review panel lists ``run_dir`` afterwards.
+
+def model_choices(models_dir: Path) -> list[str]:
+    """What the Jobs panel offers as the MPC model: ``bundled`` plus the trained model directories."""
+    folder = Path(models_dir)
+    trained = sorted(p.name for p in folder.iterdir() if (p / "model.pt").is_file()) if folder.is_dir() else []
+    return [BUNDLED, *trained]
+
+
+def resolve_mpc_model(model, task: str | None) -> str | Path:
+    """``model`` as :func:`tactile_studio.model.checkpoint.load_predictor` takes it.
+
+    None or ``"bundled"``: the bundled model of ``task``; else a model directory (holding
+    ``model.pt``) or a checkpoint path. ConfigError when there is no such file.
     """
-    raise NotImplementedError("Run MPC is not wired into the studio yet: fill in "
-                              "tactile_studio/studio/job_defs.py:make_mpc_job (issue 6)")
+    from tactile_studio.model.checkpoint import BUNDLED as BUNDLED_NAMES
+    from tactile_studio.model.checkpoint import resolve_model
+
+    if model is None or model == BUNDLED:
+        name = task or "ball"
+        if name not in BUNDLED_NAMES:
+            raise ConfigError(f"no bundled model for the {name!r} task: train one (Jobs > Train model) and choose it")
+        if not resolve_model(name).is_file():
+            raise ConfigError(f"the bundled {name} model is not shipped yet: train one (Jobs > Train model) "
+                              "and choose it under Model, or run the centroid baseline")
+        return name
+    path = resolve_model(Path(model))
+    if not path.is_file():
+        raise ConfigError(f"no model at {path}: train one first (Jobs > Train model)")
+    return Path(model)
 
 
-@not_wired
-def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path) -> Job:
-    """The paper's centroid baseline toward the active goal (issue 6); wire like :func:`make_mpc_job`."""
-    raise NotImplementedError("the centroid baseline is not wired into the studio yet: fill in "
-                              "tactile_studio/studio/job_defs.py:make_centroid_job (issue 6)")
+def _check_rig(rig):
+    if rig is None:
+        raise TactileStudioError("the rig is lent to another job; wait for it to finish")
+    if rig.stage.state == "locked":
+        raise TactileStudioError("the stage is stopped: press Unlock before starting a run")
+
+
+def _free_run_dir(run_dir: Path) -> Path:
+    """``run_dir``, or ``run_dir-2``, ``-3``... when it is taken (two runs started within a second)."""
+    run_dir = Path(run_dir)
+    candidate, n = run_dir, 1
+    while candidate.exists():
+        n += 1
+        candidate = run_dir.with_name(f"{run_dir.name}-{n}")
+    return candidate
+
+
+class _RunStopped(TactileStudioError):
+    """The job was cancelled before the run started moving."""
+
+
+class _StopAwareStage:
+    """The rig's stage as a run sees it: once the job is cancelled, it stops moving.
+
+    run_episode checks ``cancel`` only at the top of a step; the action the controller
+    answered meanwhile would still be sent. Once cancelled, moves are skipped (inside the
+    control loop) or refused (while the run starts: the contact search would wait
+    forever); a move that fails because STOP locked the stage is the expected end of a
+    stopped run, not an error.
+    """
+
+    def __init__(self, stage, cancel: threading.Event):
+        self._stage, self._cancel = stage, cancel
+        self.in_loop = False  # set by the controller wrapper at the first act()
+
+    def __getattr__(self, name):
+        return getattr(self._stage, name)
+
+    def _guarded(self, fn, *args) -> None:
+        if self._cancel.is_set():
+            if self.in_loop:
+                return
+            raise _RunStopped("cancelled before the run started")
+        try:
+            fn(*args)
+        except TactileStudioError:
+            # STOP locks the stage first and cancels the job right after: give it a moment
+            if not self._cancel.wait(1.0):
+                raise
+            if not self.in_loop:
+                raise _RunStopped("stopped before the run started") from None
+
+    def move_to(self, x: float, y: float, z: float) -> None:
+        self._guarded(self._stage.move_to, x, y, z)
+
+    def move_by(self, dx: float, dy: float, dz: float) -> None:
+        self._guarded(self._stage.move_by, dx, dy, dz)
+
+
+class _StopAwareRig:
+    """The studio's rig with a :class:`_StopAwareStage` (everything else is the rig's own)."""
+
+    def __init__(self, rig, cancel: threading.Event):
+        self._rig, self._cancel = rig, cancel
+        self.stage = _StopAwareStage(rig.stage, cancel)
+
+    def __getattr__(self, name):
+        return getattr(self._rig, name)
+
+    @property
+    def is_simulated(self) -> bool:
+        return self._rig.is_simulated
+
+    def reset(self, seed=None) -> None:
+        if self._cancel.is_set():
+            raise _RunStopped("cancelled before the run started")
+        self._rig.reset(seed)  # the simulator's reset unlocks the stage: refuse to go on after a STOP
+        if self._cancel.is_set():
+            raise _RunStopped("cancelled while the rig was reset")
+
+
+class _LoopMarker:
+    """A controller wrapper that tells the stage proxy when the control loop has begun."""
+
+    def __init__(self, controller, stage: _StopAwareStage):
+        self._controller, self._stage = controller, stage
+        self.name = controller.name
+
+    def reset(self, goal, background) -> None:
+        self._controller.reset(goal, background)
+
+    def act(self, obs):
+        self._stage.in_loop = True
+        return self._controller.act(obs)
+
+
+def _lift(rig) -> None:
+    """Lift the sensor to the start height after a cancelled run (never after STOP: the stage is locked)."""
+    stage = rig.stage
+    if stage.state == "locked":
+        return
+    here = np.asarray(stage.position_mm, dtype=float)
+    top = rig.start_mm[2] if rig.start_mm is not None else stage.limits.z_mm[1]
+    if top > here[2] + 1e-6:
+        try:
+            stage.move_to(*stage.limits.clip(np.array([here[0], here[1], top])))
+        except TactileStudioError as exc:
+            log.warning("could not lift the sensor after the run: %s", exc)
+
+
+def _run_toward_goal(rig, controller, goal, *, steps: int, run_dir: Path, seed: int, label: str,
+                     progress: Callable[[dict], None], cancel: threading.Event, cost_title: str) -> dict:
+    """The body shared by the MPC and centroid jobs: run, report every step, write the run."""
+    from tactile_studio.control.episode import RunConfig, run_episode, write_run
+    from tactile_studio.rig import MODEL_SIZE, to_model_image
+    from tactile_studio.studio.strips import every, film_strip, frames_grid, vstack
+
+    goal_small = to_model_image(goal, MODEL_SIZE)
+    actual: list[np.ndarray] = []  # model-size real frames, one per step (the frame each step saw)
+    cost_x: list[int] = []
+    cost_y: list[float] = []
+    t0 = time.perf_counter()
+
+    def strip(current, predicted, now: str = "now") -> np.ndarray:
+        # goal | now | the plan's frames, thinned to fit one row (t+5, t+10, t+15 of 15)
+        shown, ahead = [], []
+        if predicted is not None and len(predicted):
+            shown, ahead = every(list(predicted), math.ceil(len(predicted) / (LIVE_COLS - 2)))
+        head = film_strip(goal_small, current, shown, scale=2, steps=ahead, current_label=now)
+        if not actual:
+            return head
+        recent = actual[-LIVE_ACTUAL_FRAMES:]
+        return vstack([head, frames_grid(recent, scale=2, cols=LIVE_COLS, first_index=len(actual) - len(recent))])
+
+    def on_step(step: int, answer, frame) -> None:
+        actual.append(to_model_image(frame, MODEL_SIZE))
+        if answer.cost is not None and np.isfinite(answer.cost):
+            cost_x.append(step)
+            cost_y.append(float(answer.cost))
+        done = step + 1
+        per_step = (time.perf_counter() - t0) / done
+        cost = "" if answer.cost is None else f", cost {answer.cost:.5f}"
+        a = np.asarray(answer.action_mm, dtype=float)
+        info = {"fraction": done / steps, "eta_s": per_step * (steps - done),
+                "text": f"step {done}/{steps}: action ({a[0]:+.2f}, {a[1]:+.2f}, {a[2]:+.2f}) mm{cost}",
+                "strip": strip(frame, answer.predicted)}
+        if len(cost_x) >= 2:
+            info["plot"] = {"title": cost_title, "x": list(cost_x), "y": list(cost_y)}
+        progress(info)
+
+    progress({"fraction": 0.0, "eta_s": None, "text": f"{label}: pressing into the object"})
+    proxy = _StopAwareRig(rig, cancel)
+    marked = _LoopMarker(controller, proxy.stage)
+    try:
+        record = run_episode(proxy, marked, goal, config=RunConfig(steps=steps), rng=np.random.default_rng([seed, 1]),
+                             progress=on_step, cancel=cancel)
+    except _RunStopped:
+        return {"run": None, "cancelled": True}
+    if cancel.is_set():
+        _lift(rig)
+    record.info.update({"seed": seed, "studio": True, "cancelled": bool(record.info.get("cancelled")
+                                                                        or cancel.is_set())})
+    run_dir = write_run(_free_run_dir(run_dir), record)
+    final = record.arrays["frames"][-1]
+    actual.append(final)
+    mse = record.metrics.get("mse")
+    text = f"{record.steps} steps, final image MSE {mse:.5f}; wrote runs/{run_dir.name}"
+    info = {"fraction": record.steps / steps, "eta_s": 0.0, "text": text,
+            "strip": strip(final, None, "final")}
+    if len(cost_x) >= 2:
+        info["plot"] = {"title": cost_title, "x": list(cost_x), "y": list(cost_y)}
+    progress(info)
+    return {"run": str(run_dir), "steps": record.steps, "mse": mse, "l2_mm": record.metrics.get("l2_mm"),
+            "cancelled": record.info["cancelled"]}
+
+
+@contextlib.contextmanager
+def _torch_threads_for_planning():
+    """One intra-op thread on machines with <= 2 cores: two threads fighting the studio's
+    render thread made a rollout 6x slower here. Restored afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    if (os.cpu_count() or 1) <= 2:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _load_goal(rig, goal_path: Path) -> np.ndarray:
+    from tactile_studio.control.episode import goal_from_file
+
+    goal, warning = goal_from_file(Path(goal_path), tuple(rig.sensor.native_size))
+    if warning:
+        log.warning("%s", warning)
+    return goal
+
+
+def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: int, cem_iters: int,
+                 run_dir: Path, seed: int | None = None) -> Job:
+    """Tactile MPC toward the goal image at ``goal_path`` on the studio's own rig.
+
+    The job holds the hardware lock (``uses_hardware``), so jogs are refused while it runs.
+    Every step it reports the live film strip (goal | the frame the step saw | the best
+    plan's predicted frames, thinned to one row, over the newest real frames) and the
+    plan cost per step; at the end it writes ``run_dir`` (:func:`control.episode.write_run`),
+    also when cancelled (the record says so). Cancel and STOP end the run between steps.
+
+    Args:
+        rig: the studio's open rig (:attr:`StudioState.rig`).
+        goal_path: the goal image (a captured goal's native PNG).
+        model: ``None`` / ``"bundled"`` (the bundled model of the rig's task), a model
+            directory holding ``model.pt``, or a checkpoint path.
+        steps: control steps.
+        cem_samples: CEM samples per iteration; cem_iters: CEM iterations.
+        run_dir: the run directory to create (``recordings/runs/mpc-<time>``; a suffix is
+            added if it is taken).
+        seed: seeds the rig's reset and CEM (default: fresh entropy, recorded in the run).
+    """
+    import dataclasses
+
+    from tactile_studio.control.mpc import MPCConfig, TactileMPC
+    from tactile_studio.model.checkpoint import load_predictor
+
+    _check_rig(rig)
+    if steps < 1 or cem_samples < 2 or cem_iters < 1:
+        raise ConfigError(f"steps, CEM samples and iterations must be >= 1, 2, 1; got {steps}, {cem_samples}, {cem_iters}")
+    spec = resolve_mpc_model(model, rig.task)
+    goal = _load_goal(rig, goal_path)
+    seed = secrets.randbits(31) if seed is None else int(seed)
+    base = MPCConfig()
+    cem = dataclasses.replace(base.cem, samples=int(cem_samples), iterations=int(cem_iters),
+                              elites=min(base.cem.elites, max(2, int(cem_samples) // 2)))
+    model_name = spec if isinstance(spec, str) else Path(spec).name
+
+    def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
+        with _torch_threads_for_planning():
+            progress({"fraction": 0.0, "eta_s": None, "text": f"loading the {model_name} model"})
+            predictor = load_predictor(spec, task=rig.task)
+            if cancel.is_set():
+                return {"run": None, "cancelled": True}
+            controller = TactileMPC(predictor, dataclasses.replace(base, cem=cem), rng=np.random.default_rng([seed, 2]),
+                                    task=rig.task)
+            result = _run_toward_goal(rig, controller, goal, steps=steps, run_dir=run_dir, seed=seed, label="MPC",
+                                      progress=progress, cancel=cancel, cost_title="plan cost per step")
+        return {**result, "model": str(spec)}
+
+    return Job(name=f"MPC {steps} steps ({model_name}, CEM {cem_samples}x{cem_iters})", run=run,
+               uses_hardware=True, kind="mpc")
+
+
+def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: int | None = None) -> Job:
+    """The paper's centroid baseline toward the goal at ``goal_path``; runs and reports like
+    :func:`make_mpc_job` (the strip has no plan; the plot is the centroid distance in px)."""
+    from tactile_studio.control.centroid import CentroidConfig, CentroidController
+
+    _check_rig(rig)
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    goal = _load_goal(rig, goal_path)
+    seed = secrets.randbits(31) if seed is None else int(seed)
+
+    def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
+        controller = CentroidController(CentroidConfig.for_task(rig.task))
+        return _run_toward_goal(rig, controller, goal, steps=steps, run_dir=run_dir, seed=seed, label="centroid",
+                                progress=progress, cancel=cancel, cost_title="centroid distance per step (px)")
+
+    return Job(name=f"centroid baseline {steps} steps", run=run, uses_hardware=True, kind="centroid")

@@ -187,6 +187,17 @@ class JobsPanel:
         self.cancel_button = gui.add_button("Cancel job", disabled=True, icon="player-stop")
         self.cancel_button.on_click(lambda _: self.runner.cancel())
 
+        # First in the tab, so a run's strip is in view without scrolling (hidden until a run).
+        with gui.add_folder("Film strip (live)"):
+            self.strip_md = gui.add_markdown("goal | current | predicted frames appear here during a run")
+            self.strip = gui.add_image(np.full((48, 64 * 3, 3), 40, np.uint8), format="png", visible=False)
+            from viser import uplot
+
+            self.plot = gui.add_uplot((np.zeros(2), np.zeros(2)), (uplot.Series(label="step"),
+                                      uplot.Series(label="value", stroke="#e8590c", width=2)),
+                                      scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
+                                      title="", aspect=2.0, visible=False)
+
         with gui.add_folder("Collect data"):
             specs = list(SIM_SPECS) if state.is_simulated else [state.spec]
             self.collect_rig = gui.add_dropdown("Task", specs, initial_value=state.spec if state.spec in specs else specs[0],
@@ -206,10 +217,16 @@ class JobsPanel:
             gui.add_markdown(f"<small>Train: {why}</small>" if why else "")
 
         with gui.add_folder("Run toward the active goal"):
-            self.mpc_steps = gui.add_number("Steps", 20, min=1, step=1)
+            self.mpc_steps = gui.add_number("Control steps", 20, min=1, step=1)
+            self.mpc_model = gui.add_dropdown("Model", job_defs.model_choices(state.models_dir),
+                                              initial_value=job_defs.BUNDLED,
+                                              hint=f"bundled: the shipped {state.task or 'ball'} model; "
+                                                   "or a model trained here (models/<name>)")
+            state.on("models", lambda _: self._refresh_models())
             self.cem_samples = gui.add_number("CEM samples", 200, min=8, step=1)
             self.cem_iters = gui.add_number("CEM iterations", 3, min=1, step=1)
             why_mpc, why_centroid = job_defs.mpc_unavailable(), job_defs.centroid_unavailable()
+            self._why = {"mpc": why_mpc, "centroid": why_centroid, "train": why}
             self.mpc_button = gui.add_button("Run MPC", disabled=why_mpc is not None, hint=why_mpc, icon="target")
             self.mpc_button.on_click(lambda _: self._start(self._mpc_job))
             self.centroid_button = gui.add_button("Centroid baseline", disabled=why_centroid is not None,
@@ -218,14 +235,6 @@ class JobsPanel:
             hints = [f"Run MPC: {why_mpc}" if why_mpc else "", f"Centroid: {why_centroid}" if why_centroid else ""]
             gui.add_markdown("<small>" + "<br/>".join(h for h in hints if h) + "</small>" if any(hints) else "")
 
-        with gui.add_folder("Film strip (live)"):
-            self.strip_md = gui.add_markdown("goal | current | predicted frames appear here during a run")
-            self.strip = gui.add_image(np.full((48, 64 * 3, 3), 40, np.uint8), format="png", visible=False)
-            from viser import uplot
-
-            self.plot = gui.add_uplot((np.zeros(2), np.zeros(2)), (uplot.Series(label="step"),
-                                      uplot.Series(label="value", stroke="#e8590c", width=2)),
-                                      title="", aspect=2.0, visible=False)
         runner.subscribe(self._on_status)
 
     # -- launching (GUI callbacks: build the job, post it, return) -----------------------
@@ -267,13 +276,21 @@ class JobsPanel:
         return self._defs.make_train_job(self.state.datasets_dir / name, self.state.models_dir / name,
                                          steps=int(self.train_steps.value))
 
+    def _refresh_models(self) -> None:
+        names = self._defs.model_choices(self.state.models_dir)
+        self.mpc_model.options = names
+        if self.mpc_model.value not in names:
+            self.mpc_model.value = self._defs.BUNDLED
+
     def _goal_path(self):
         if self.state.active_goal is None:
             raise TactileStudioError("no active goal: capture or select one in the Goals tab")
         return self.state.goals_dir / f"{self.state.active_goal}.png"
 
     def _mpc_job(self):
-        return self._defs.make_mpc_job(self.state.rig, self._goal_path(), self.state.models_dir, steps=int(self.mpc_steps.value),
+        choice = self.mpc_model.value
+        model = None if choice == self._defs.BUNDLED else self.state.models_dir / choice
+        return self._defs.make_mpc_job(self.state.rig, self._goal_path(), model, steps=int(self.mpc_steps.value),
                                        cem_samples=int(self.cem_samples.value), cem_iters=int(self.cem_iters.value),
                                        run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
 
@@ -290,6 +307,9 @@ class JobsPanel:
         self.bar.color = {"failed": "red", "cancelled": "yellow", "done": "green"}.get(status.state)
         self.cancel_button.disabled = status.state != "running"
         self.collect_button.disabled = status.running
+        for key, button in (("train", self.train_button), ("mpc", self.mpc_button),
+                            ("centroid", self.centroid_button)):
+            button.disabled = status.running or self._why[key] is not None
         strip = status.progress.get("strip")
         if strip is not None:
             self.strip.image = strip
@@ -310,3 +330,7 @@ class JobsPanel:
             self.state.notify(f"{status.name} done", status.progress.get("text", ""), "success")
         if status.kind == "collect":
             self.state.emit("datasets", status.result)
+        elif status.kind == "train":
+            self.state.emit("models", status.result)
+        elif status.kind in ("mpc", "centroid"):
+            self.state.emit("runs", status.result)

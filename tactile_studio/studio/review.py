@@ -1,8 +1,11 @@
-"""Review: datasets under ``datasets/*/`` (browse an episode as a strip of its 48x64 frames)
-and runs under ``runs/*/`` (their metrics, and the strip images they saved).
+"""Review: datasets under ``datasets/*/`` (browse an episode as a strip of its 48x64 frames),
+runs under ``runs/`` and models under ``models/*/``.
 
-The run format is written by the controllers (issue 6); until it exists, a run folder is
-shown as its ``metrics.json`` (if any) and the first PNG it holds.
+A run (read with :func:`tactile_studio.control.episode.read_run`) shows its goal and final
+frame side by side, its metrics, and, step by step, the frames the best plan predicted
+against the real frames that followed (MPC), or all its frames (the centroid baseline).
+A model shows the validation film strip and the numbers ``tactile-studio train`` leaves
+beside it (``strip.png``, ``eval.json``).
 """
 
 from __future__ import annotations
@@ -17,30 +20,39 @@ import numpy as np
 from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_meta
 from tactile_studio.errors import RecordingError
 from tactile_studio.studio.state import StudioState
-from tactile_studio.studio.strips import frames_grid, tile
+from tactile_studio.studio.strips import caption, compare_rows, frames_grid, hstack, tile, vstack
 
 NOTHING = "(nothing recorded yet)"
 STRIP_COLS = 4  # 48x64 tiles at 2x: four across fill the panel
+COMPARE_COLS = 5  # predicted/real pairs per row in a run's step view
 
 
 @dataclass(frozen=True)
 class Entry:
-    label: str  # what the dropdown shows: "dataset: ball-1" / "run: mpc-2"
-    kind: str  # dataset | run
+    label: str  # what the dropdown shows: "dataset: ball-1" / "run: mpc-2" / "model: ball-1"
+    kind: str  # dataset | run | model
     path: Path
 
 
-def list_entries(datasets_dir: Path, runs_dir: Path) -> list[Entry]:
-    """Datasets (folders with a meta.json) and run folders, newest first within each kind."""
+def _newest_first(dirs) -> list[Path]:
+    return sorted(dirs, key=lambda p: p.stat().st_mtime, reverse=True)
+
+
+def list_entries(datasets_dir: Path, runs_dir: Path, models_dir: Path | None = None) -> list[Entry]:
+    """Datasets (folders with a meta.json), complete runs (``run.json``, any depth under
+    ``runs_dir``) and models (folders with a ``model.pt``), newest first within each kind."""
+    from tactile_studio.control.episode import list_runs
+
     out = []
-    for kind, folder in (("dataset", datasets_dir), ("run", runs_dir)):
-        if not folder.is_dir():
-            continue
-        dirs = [p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")]
-        if kind == "dataset":
-            dirs = [p for p in dirs if (p / "meta.json").is_file()]
-        for p in sorted(dirs, key=lambda p: p.stat().st_mtime, reverse=True):
-            out.append(Entry(f"{kind}: {p.name}", kind, p))
+    if datasets_dir.is_dir():
+        dirs = [p for p in datasets_dir.iterdir() if p.is_dir() and not p.name.startswith(".")
+                and (p / "meta.json").is_file()]
+        out += [Entry(f"dataset: {p.name}", "dataset", p) for p in _newest_first(dirs)]
+    runs = [p for p in list_runs(runs_dir) if not any(part.startswith(".") for part in p.relative_to(runs_dir).parts)]
+    out += [Entry(f"run: {p.relative_to(runs_dir).as_posix()}", "run", p) for p in _newest_first(runs)]
+    if models_dir is not None and models_dir.is_dir():
+        dirs = [p for p in models_dir.iterdir() if p.is_dir() and (p / "model.pt").is_file()]
+        out += [Entry(f"model: {p.name}", "model", p) for p in _newest_first(dirs)]
     return out
 
 
@@ -65,45 +77,131 @@ def episode_strip(root: Path, index: int, *, scale: int = 2, cols: int = STRIP_C
     return strip, caption
 
 
-def run_view(root: Path) -> tuple[np.ndarray, str]:
-    """(image, markdown) for a run folder: its metrics and its first saved PNG."""
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.5g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items() if x is not None)
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return str(v)
+
+
+def planned_steps(record) -> list[int]:
+    """The steps of a run that have a plan with predicted frames (MPC; step 0 sends a zero action)."""
+    if "predictions" not in record.arrays:
+        return []
+    return [int(i) for i in np.flatnonzero(record.arrays["planned"])]
+
+
+def run_summary(root: Path, record) -> str:
+    """The markdown beside a run: what ran, how it ended, its metrics and timings."""
+    info, metrics = record.info, record.metrics
+    lines = [f"**{root.name}**: {record.controller} on `{record.rig}`, {record.steps} steps"
+             + (" (**cancelled**)" if info.get("cancelled") else "")]
+    for key in ("mse", "l2_mm", "success", "deflection_err_deg"):
+        if metrics.get(key) is not None:
+            lines.append(f"- {'final image MSE' if key == 'mse' else key}: {_fmt(metrics[key])}")
+    costs = record.arrays.get("costs")
+    if costs is not None and np.isfinite(costs).any():
+        finite = costs[np.isfinite(costs)]
+        lines.append(f"- cost: first {finite[0]:.5g}, last {finite[-1]:.5g}, min {finite.min():.5g}")
+    for key, label in (("replan_s_median", "median replan s"), ("run_s", "run s"), ("model", "model"),
+                       ("seed", "seed")):
+        if info.get(key) is not None:
+            lines.append(f"- {label}: {_fmt(info[key])}")
+    return "\n".join(lines)
+
+
+def run_view(root: Path, step: int | None = None, record=None) -> tuple[np.ndarray, str]:
+    """(image, markdown) for a run directory.
+
+    The image: goal | start | final on top; below, for MPC, the plan made at ``step``
+    (default: the first planned step) as predicted frames over the real frames that
+    followed; for runs without plans, every frame of the run.
+    """
+    from tactile_studio.control.episode import read_run
+
+    record = read_run(root) if record is None else record
+    frames = record.arrays["frames"]  # (N+1, 48, 64, 3)
+    text = run_summary(root, record)
+    planned = planned_steps(record)
+    k = None
+    if planned:
+        k = planned[0] if step is None or step not in planned else step
+    head = [tile(record.goal_model, scale=2, label="goal"), tile(frames[0], scale=2, label="start")]
+    if k is not None:
+        head.append(tile(frames[k], scale=2, label=f"now (step {k})"))
+    head.append(tile(frames[-1], scale=2, label=f"final (step {len(frames) - 1})"))
+    parts = [hstack(head, gap_px=6)]
+    if k is not None:
+        preds = record.arrays["predictions"][k]  # (H, h, w, 3)
+        after = frames[k + 1:k + 1 + len(preds)]
+        rows = compare_rows(preds, after, first_step=k, cols=COMPARE_COLS)
+        cost = record.arrays["costs"][k]
+        parts += [caption(f"step {k}: the plan's predicted frames over the real frames that followed"
+                          + (f" (cost {cost:.5f})" if np.isfinite(cost) else ""), rows.shape[1]), rows]
+        text += f"\n\nstep {k} of {len(planned)} planned steps: predicted vs real frames below"
+    else:
+        grid = frames_grid(frames, scale=2, cols=COMPARE_COLS)
+        parts += [caption("every frame of the run", grid.shape[1]), grid]
+    return vstack(parts), text
+
+
+def model_view(root: Path) -> tuple[np.ndarray, str]:
+    """(image, markdown) for a model directory: its validation strip and its eval.json numbers."""
     lines = [f"**{root.name}**"]
-    metrics = root / "metrics.json"
-    if metrics.is_file():
+    report = root / "eval.json"
+    if report.is_file():
         try:
-            data = json.loads(metrics.read_text())
-            lines += [f"- {k}: {v}" for k, v in data.items()] if isinstance(data, dict) else [f"- {data}"]
+            data = json.loads(report.read_text())
+            for key in ("steps", "train_loss", "val_loss", "ratio_last_step", "windows", "wall_s"):
+                if data.get(key) is not None:
+                    lines.append(f"- {key}: {_fmt(data[key])}")
+            mse, copy = data.get("per_step_mse"), data.get("per_step_copy_last")
+            if mse and copy:
+                lines.append(f"- held-out MSE at step {len(mse)}: {mse[-1]:.5f} (copy-last {copy[-1]:.5f})")
         except (OSError, ValueError) as exc:
-            lines.append(f"- metrics.json unreadable: {exc}")
-    files = sorted(p.name for p in root.iterdir())
-    lines.append(f"<small>{len(files)} files: {', '.join(files[:12])}{' ...' if len(files) > 12 else ''}</small>")
-    pngs = sorted(root.glob("*.png"))
+            lines.append(f"- eval.json unreadable: {exc}")
+    else:
+        lines.append("- no eval.json (written by `tactile-studio train`)")
     image = None
-    if pngs:
-        bgr = cv2.imread(str(pngs[0]), cv2.IMREAD_COLOR)
+    strip = root / "strip.png"
+    if strip.is_file():
+        bgr = cv2.imread(str(strip), cv2.IMREAD_COLOR)
         image = None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    return (image if image is not None else tile(None, label="no images in this run")), "\n".join(lines)
+    if image is None:
+        lines.append("- no validation strip (strip.png, written by `tactile-studio train`)")
+        image = tile(None, label="no validation strip")
+    else:
+        lines.append("validation strip: held-out truth over the model's prediction")
+    return image, "\n".join(lines)
 
 
 class ReviewPanel:
-    """The Review tab; refreshes itself when a collection job ends."""
+    """The Review tab; refreshes itself when a collection, training or run job ends."""
 
     def __init__(self, gui, state: StudioState):
         self.state = state
         self._entries: list[Entry] = []
+        self._run_cache = None  # (path, record): the planned steps of the run on show
         self.source = gui.add_dropdown("Recording", [NOTHING])
         self.source.on_update(lambda _: self._show())
         refresh = gui.add_button("Refresh", icon="refresh")
         refresh.on_click(lambda _: self.refresh())
         self.episode = gui.add_slider("Episode", min=0, max=1, step=1, initial_value=0, disabled=True)
         self.episode.on_update(lambda _: self._show())
+        self.step = gui.add_slider("Step", min=0, max=1, step=1, initial_value=1, disabled=True,
+                                   hint="a run's control step: its plan against what really followed")
+        self.step.on_update(lambda _: self._show())
         self.info = gui.add_markdown("")
         self.image = gui.add_image(tile(None, label="nothing selected"), format="png")
-        state.on("datasets", lambda _: self.refresh())
+        for topic in ("datasets", "runs", "models"):
+            state.on(topic, lambda _: self.refresh())
         self.refresh()
 
     def refresh(self) -> None:
-        self._entries = list_entries(self.state.datasets_dir, self.state.runs_dir)
+        self._entries = list_entries(self.state.datasets_dir, self.state.runs_dir, self.state.models_dir)
         labels = [e.label for e in self._entries] or [NOTHING]
         current = self.source.value
         self.source.options = labels
@@ -116,13 +214,20 @@ class ReviewPanel:
     def _show(self) -> None:
         entry = self._entry()
         try:
+            self.step.disabled = True
+            self.step.visible = entry is not None and entry.kind == "run"
+            self.episode.visible = entry is None or entry.kind == "dataset"
             if entry is None:
                 self.info.content = "Collect a dataset in the Jobs tab, or run MPC, to see it here."
                 self.episode.disabled = True
                 return
+            if entry.kind == "model":
+                self.episode.disabled = True
+                self.image.image, self.info.content = model_view(entry.path)
+                return
             if entry.kind == "run":
                 self.episode.disabled = True
-                self.image.image, self.info.content = run_view(entry.path)
+                self._show_run(entry.path)
                 return
             indices = episode_indices(entry.path)
             if not indices:
@@ -137,5 +242,19 @@ class ReviewPanel:
             strip, caption = episode_strip(entry.path, index)
             self.image.image = strip
             self.info.content = dataset_summary(entry.path) + f"\n\n{caption}"
-        except (RecordingError, OSError) as exc:
+        except (RecordingError, OSError, ValueError, KeyError) as exc:
             self.info.content = f"cannot show {entry.label if entry else '?'}: {exc}"
+
+    def _show_run(self, root: Path) -> None:
+        from tactile_studio.control.episode import read_run
+
+        if self._run_cache is None or self._run_cache[0] != root:
+            self._run_cache = (root, read_run(root))
+        planned = planned_steps(self._run_cache[1])
+        step = int(self.step.value)
+        if planned:
+            self.step.min, self.step.max = planned[0], max(planned[-1], planned[0] + 1)
+            if step not in planned:
+                step = min(planned, key=lambda k: abs(k - step))
+            self.step.disabled = len(planned) < 2
+        self.image.image, self.info.content = run_view(root, step, self._run_cache[1])

@@ -66,7 +66,7 @@ def hstack(tiles: Sequence[np.ndarray], *, gap_px: int = 4) -> np.ndarray:
 
 
 def film_strip(goal, current, predicted: Sequence = (), *, scale: int = 3, gap_px: int = 4,
-               labels: bool = True) -> np.ndarray:
+               labels: bool = True, steps: Sequence[int] | None = None, current_label: str = "now") -> np.ndarray:
     """The MPC strip: goal | current | predicted frames, as one RGB uint8 image.
 
     Args:
@@ -77,16 +77,22 @@ def film_strip(goal, current, predicted: Sequence = (), *, scale: int = 3, gap_p
         scale: integer upscaling of the 48x64 tiles.
         gap_px: pixels between tiles; a wider gap separates goal | current from the plan.
         labels: draw "goal", "now", "t+1", ... above the tiles.
+        steps: how far ahead each predicted frame is (its "t+k" label); default 1, 2, ...
+            (pass e.g. 3, 6, 9 when showing every third frame of a plan).
+        current_label: the label of the current frame's tile.
 
     Returns:
         RGB uint8 ``(h, w, 3)``.
     """
     tiles = [tile(goal, scale=scale, label="goal" if labels else None),
-             tile(current, scale=scale, label="now" if labels else None)]
+             tile(current, scale=scale, label=current_label if labels else None)]
     head = hstack(tiles, gap_px=gap_px)
     if not len(predicted):
         return head
-    plan = hstack([tile(p, scale=scale, label=f"t+{i + 1}" if labels else None) for i, p in enumerate(predicted)],
+    ahead = list(steps) if steps is not None else list(range(1, len(predicted) + 1))
+    if len(ahead) != len(predicted):
+        raise ValueError(f"{len(predicted)} predicted frames but {len(ahead)} step labels")
+    plan = hstack([tile(p, scale=scale, label=f"t+{k}" if labels else None) for k, p in zip(ahead, predicted, strict=True)],
                   gap_px=gap_px)
     return hstack([head, plan], gap_px=3 * gap_px)
 
@@ -122,3 +128,64 @@ def grid(tiles: Sequence[np.ndarray], *, cols: int = 8, gap_px: int = 2) -> np.n
             out.append(np.full((gap_px, row.shape[1], 3), BACKGROUND, np.uint8))
         out.append(row)
     return np.concatenate(out, axis=0)
+
+
+def vstack(images: Sequence[np.ndarray], *, gap_px: int = 6) -> np.ndarray:
+    """Images one above the other, left-aligned, narrower ones padded on the right."""
+    images = [as_rgb_uint8(im) for im in images if im is not None]
+    if not images:
+        raise ValueError("nothing to stack")
+    width = max(im.shape[1] for im in images)
+    out = []
+    for i, im in enumerate(images):
+        if im.shape[1] < width:
+            im = np.concatenate([im, np.full((im.shape[0], width - im.shape[1], 3), BACKGROUND, np.uint8)], axis=1)
+        if i:
+            out.append(np.full((gap_px, width, 3), BACKGROUND, np.uint8))
+        out.append(im)
+    return np.concatenate(out, axis=0)
+
+
+def caption(text: str, width: int, *, height: int = 16) -> np.ndarray:
+    """A bar of ``width`` pixels holding one line of text (headings inside a composed image)."""
+    bar = np.full((height, max(1, width), 3), BACKGROUND, np.uint8)
+    cv2.putText(bar, text[:120], (2, height - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, LABEL_COLOR, 1, cv2.LINE_AA)
+    return bar
+
+
+def every(frames: Sequence, stride: int) -> tuple[list, list[int]]:
+    """Every ``stride``-th frame of a plan (the last always kept) and how far ahead each is (1-based)."""
+    n = len(frames)
+    if n == 0:
+        return [], []
+    stride = max(1, int(stride))
+    ahead = list(range(stride, n + 1, stride))
+    if not ahead or ahead[-1] != n:
+        ahead.append(n)
+    return [frames[k - 1] for k in ahead], ahead
+
+
+def compare_rows(predicted: Sequence, actual: Sequence, *, first_step: int = 0, scale: int = 2, cols: int = 8,
+                 gap_px: int = 2) -> np.ndarray:
+    """A plan's predicted frames against the real frames that followed, in pairs of rows.
+
+    Args:
+        predicted: frames t+1 .. t+H the model predicted at step ``first_step``.
+        actual: the real frames that followed (may be shorter than ``predicted``: the run
+            ended; missing ones are drawn as empty tiles).
+        first_step: the control step the plan was made at (labels show absolute steps).
+        cols: tiles per row; each chunk of ``cols`` gives a "pred" row and a "real" row.
+    """
+    predicted = list(predicted)
+    if not predicted:
+        raise ValueError("no predicted frames to compare")
+    actual = list(actual)
+    rows = []
+    for c0 in range(0, len(predicted), cols):
+        idx = range(c0, min(c0 + cols, len(predicted)))
+        rows.append(hstack([tile(predicted[i], scale=scale, label=f"pred {first_step + i + 1}") for i in idx],
+                           gap_px=gap_px))
+        real = hstack([tile(actual[i] if i < len(actual) else None, scale=scale,
+                            label=f"real {first_step + i + 1}") for i in idx], gap_px=gap_px)
+        rows.append(vstack([rows.pop(), real], gap_px=gap_px))
+    return vstack(rows, gap_px=4 * gap_px)
