@@ -126,10 +126,10 @@ def test_jog_buttons_move_the_stage(studio, page):
     page.get_by_role("button", name="+X", exact=True).click()
     wait_until(lambda: abs(readout(page)[0] - (x0 + 1.0)) < 0.05, what="x to grow by the 1 mm step")
     # press into the ball (its top is at z = 7 mm): two 1 mm steps down from 8.5
-    for _ in range(2):
+    for k in (1, 2):
         page.get_by_role("button", name="-Z", exact=True).click()
+        wait_until(lambda k=k: readout(page)[2] < z0 - k + 0.1, what=f"z to drop by {k} mm")
         wait_until(studio.state.motion_idle, what="the move to finish")
-    wait_until(lambda: readout(page)[2] < z0 - 1.9, what="z to drop by 2 mm")
     playwright_api.expect(page.locator("p", has_text="Force:").first).not_to_have_text(
         re.compile(r"Force:\s*0\.00 N"), timeout=WAIT_MS)
 

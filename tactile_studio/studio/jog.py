@@ -33,10 +33,11 @@ def format_position(position_mm, stage_state: str) -> str:
 
 
 class _Hold:
-    __slots__ = ("start", "last", "continuous")
+    __slots__ = ("start", "last", "messages", "continuous")
 
     def __init__(self, now: float):
         self.start = self.last = now
+        self.messages = 1
         self.continuous = False
 
 
@@ -104,7 +105,11 @@ class JogPanel:
                 self._holds[label] = _Hold(now)
                 return
             hold.last = now
-            if now - hold.start < HOLD_START_S:
+            hold.messages += 1
+            # Count the browser's hold messages (sent at HOLD_HZ while pressed) rather than
+            # trusting arrival times: on a loaded machine a burst of late messages from a
+            # quick click must not turn it into a continuous jog (whose release sends no step).
+            if now - hold.start < HOLD_START_S or hold.messages < HOLD_START_S * HOLD_HZ:
                 return
             hold.continuous = True
         self.state.post_move_by(self._delta(label, min(float(self.step.value), HOLD_STEP_MAX_MM)))
