@@ -102,3 +102,23 @@ def test_guard_on_a_grbl_stage(tmp_path):
 def test_config_validation_names_the_field(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):
         GuardConfig(**bad)
+
+
+def test_move_holding_depth_goes_sideways_when_pressing_is_refused():
+    guard, stage = guarded()
+    with pytest.raises(ContactLimitError):
+        guard.move_by(0.0, 0.0, -10.0)
+    z_limit = stage.position_mm[2]
+    done = guard.move_to_holding_depth(2.0, 1.0, z_limit - 1.0)  # asks to press on and move sideways
+    assert done[:2] == pytest.approx([2.0, 1.0])
+    assert done[2] >= z_limit  # it held the depth instead of pressing
+    assert stage.position_mm == pytest.approx(done)
+
+
+def test_a_micron_downward_wobble_is_not_a_press():
+    guard, stage = guarded()
+    with pytest.raises(ContactLimitError):
+        guard.move_by(0.0, 0.0, -10.0)
+    here = stage.position_mm.copy()
+    guard.move_to(here[0] + 1.0, here[1], here[2] - 0.005)  # the read-back position wobbled
+    assert stage.position_mm[0] == pytest.approx(here[0] + 1.0)

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from tactile_studio.control import Controller, ControlStep, Observation
-from tactile_studio.errors import ConfigError, ContactLimitError, RecordingError
+from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import fsync_dir
 from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Rig
 from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
@@ -200,11 +200,7 @@ class RigSession:
         action = np.clip(np.asarray(action_mm, dtype=float).reshape(3), -self.cfg.bounds_mm, self.cfg.bounds_mm)
         target = self.stage.limits.clip(self.commanded + action)
         target[2] = np.clip(target[2], self.band.lo, self.band.hi)
-        try:
-            self.stage.move_to(*target)
-        except ContactLimitError:  # the guard refused the downward part: move only sideways
-            target[2] = max(float(self.stage.position_mm[2]), target[2])
-            self.stage.move_to(*target)
+        target = self.stage.move_to_holding_depth(*target)  # the guard may refuse the downward part
         executed = target - self.commanded
         self.commanded = target
         return executed

@@ -32,7 +32,7 @@ from tactile_studio.data.episodes import (
     write_meta,
 )
 from tactile_studio.data.resets import ResetHook, default_reset
-from tactile_studio.errors import ConfigError, ContactLimitError, RecordingError
+from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
 from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
 
@@ -149,7 +149,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
     z_hi = min(limits.z_mm[1], z_contact - cfg.depth_band_mm[0])
     commanded = np.asarray(stage.position_mm, dtype=float).copy()
     commanded[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), z_lo, z_hi)
-    _guarded_move(stage, commanded)
+    stage.move_to_holding_depth(*commanded)
     commanded = np.asarray(stage.position_mm, dtype=float)
 
     t0 = rig.clock_s()
@@ -188,27 +188,12 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
         z_hi = float(np.clip(z_hi + shift, z_lo, limits.z_mm[1]))
         target = limits.clip(commanded + action)
         target[2] = np.clip(target[2], z_lo, z_hi)
-        target = _guarded_move(stage, target)
+        target = stage.move_to_holding_depth(*target)
         actions.append((target - commanded).astype(np.float32))
         commanded = target
         observe()
     stage.move_to(*limits.clip(np.array([commanded[0], commanded[1], max(commanded[2], start[2])])))
     return _assemble(frames, natives, positions, times, forces, contacts, truths, actions)
-
-
-def _guarded_move(stage: GuardedStage, target: np.ndarray) -> np.ndarray:
-    """Move to ``target``; if the guard refuses the downward part, move only sideways.
-
-    Returns the target that was actually commanded.
-    """
-    try:
-        stage.move_to(*target)
-        return np.asarray(target, dtype=float)
-    except ContactLimitError:
-        here = np.asarray(stage.position_mm, dtype=float)
-        sideways = np.array([target[0], target[1], max(here[2], target[2])])
-        stage.move_to(*sideways)
-        return sideways
 
 
 def _assemble(frames, natives, positions, times, forces, contacts, truths, actions) -> Episode:

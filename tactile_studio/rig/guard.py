@@ -24,6 +24,8 @@ from tactile_studio.rig.images import to_model_image
 
 log = logging.getLogger(__name__)
 
+DOWNWARD_TOLERANCE_MM = 0.01  # smaller downward moves pass unguarded (0.03 N at 3.3 N/mm)
+
 
 @dataclass(frozen=True)
 class GuardConfig:
@@ -126,7 +128,9 @@ class GuardedStage:
         target = self.limits.check((x, y, z))
         start = np.asarray(self.stage.position_mm, dtype=float)
         dz = target[2] - start[2]
-        if dz >= 0:
+        # A "downward" move of a few microns is a servo or rounding wobble of the read-back
+        # position (a stage pushed up by a hard contact reads slightly high), not a press.
+        if dz >= -DOWNWARD_TOLERANCE_MM:
             self.stage.move_to(*target)
             return
         n = max(1, math.ceil(-dz / self.config.step_mm - 1e-9))
@@ -139,6 +143,23 @@ class GuardedStage:
                     f"(target z={target[2]:.3f} mm). Move up or sideways, or raise [guard] limits"
                 )
             self.stage.move_to(*(start + (target - start) * (i / n)))
+
+    def move_to_holding_depth(self, x: float, y: float, z: float) -> np.ndarray:
+        """Move to (x, y, z); if the guard refuses the downward part, move only sideways.
+
+        The sideways move holds the depth where the guard stopped (a hair higher, so that a
+        wobble of the read-back position cannot make the retry a press). Returns the target
+        that was finally commanded, (3,) mm. Used by data collection and controller runs.
+        """
+        target = self.limits.check((x, y, z))
+        try:
+            self.move_to(*target)
+            return target
+        except ContactLimitError:
+            here = np.asarray(self.stage.position_mm, dtype=float)
+            target[2] = min(max(here[2], target[2]) + 2 * DOWNWARD_TOLERANCE_MM, self.limits.z_mm[1])
+            self.move_to(*target)
+            return target
 
     def move_by(self, dx: float, dy: float, dz: float) -> None:
         """Move by (dx, dy, dz) mm, guarded as :meth:`move_to`."""
