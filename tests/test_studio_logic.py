@@ -412,8 +412,18 @@ def test_bare_command_serves_until_ctrl_c(tmp_path):
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as response:
             assert response.status == 200 and b"<html" in response.read(2000).lower()
         assert (tmp_path / "goals").is_dir() and (tmp_path / "datasets").is_dir()
+        import threading
+
+        # Keep reading the child's output, so that a full pipe can never block its shutdown.
+        drain = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+        drain.start()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        try:
+            code = proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise AssertionError("the studio did not stop within 60 s of Ctrl-C:\n" + "".join(lines)) from None
+        assert code == 0, "".join(lines)
     finally:
         if proc.poll() is None:
             proc.kill()

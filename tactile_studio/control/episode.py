@@ -43,7 +43,7 @@ import numpy as np
 from tactile_studio.control import Controller, ControlStep, Observation
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import fsync_dir
-from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Rig
+from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Rig, lift
 from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
 from tactile_studio.rig.images import to_model_image
 
@@ -206,9 +206,7 @@ class RigSession:
         return executed
 
     def lift(self) -> None:
-        start_z = self.rig.start_mm[2] if self.rig.start_mm is not None else self.stage.limits.z_mm[1]
-        c = self.commanded
-        self.stage.move_to(*self.stage.limits.clip(np.array([c[0], c[1], max(c[2], start_z)])))
+        self.commanded = lift(self.stage, None if self.rig.start_mm is None else self.rig.start_mm[2])
 
 
 Progress = Callable[[int, ControlStep, np.ndarray], None]  # (step, answer, frame before it)

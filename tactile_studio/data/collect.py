@@ -34,6 +34,7 @@ from tactile_studio.data.episodes import (
 from tactile_studio.data.resets import ResetHook, default_reset
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
+from tactile_studio.rig.base import lift
 from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
 
 TASK_ACTIONS = {"ball": 15, "stick": 15, "die": 18}  # episode lengths of the authors' configs
@@ -192,7 +193,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
         actions.append((target - commanded).astype(np.float32))
         commanded = target
         observe()
-    stage.move_to(*limits.clip(np.array([commanded[0], commanded[1], max(commanded[2], start[2])])))
+    lift(stage, start[2])
     return _assemble(frames, natives, positions, times, forces, contacts, truths, actions)
 
 

@@ -14,16 +14,14 @@ from collections.abc import Callable
 import numpy as np
 
 from tactile_studio.rig import Rig
+from tactile_studio.rig.base import lift as lift_stage
 
 ResetHook = Callable[[Rig, np.random.Generator], None]
 
 
 def lift(rig: Rig) -> None:
-    """Move straight up to the start height (or the top of the travel)."""
-    here = np.asarray(rig.stage.position_mm, dtype=float)
-    z = rig.start_mm[2] if rig.start_mm is not None else rig.stage.limits.z_mm[1]
-    if z > here[2]:
-        rig.stage.move_to(here[0], here[1], z)
+    """Move straight up to the start height (or the top of the travel), never down."""
+    lift_stage(rig.stage, None if rig.start_mm is None else rig.start_mm[2])
 
 
 def sim_reset(rig: Rig, rng: np.random.Generator) -> None:

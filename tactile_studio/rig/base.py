@@ -134,6 +134,22 @@ class Stage(Protocol):
         ...
 
 
+def lift(stage: Stage, z_mm: float | None = None, *, clearance_mm: float = 1.0) -> np.ndarray:
+    """Move straight up, off the object: to ``z_mm`` (default: the top of the travel), and
+    at least ``clearance_mm`` above where the stage is now, within the travel box.
+
+    Never a downward move, even when the object has pushed the sensor above ``z_mm`` (a
+    die tipping onto an edge does). Returns the target, (3,) mm.
+    """
+    here = np.asarray(stage.position_mm, dtype=float)
+    top = stage.limits.z_mm[1]
+    z = top if z_mm is None else float(z_mm)
+    target = np.array([here[0], here[1], min(top, max(z, here[2] + clearance_mm))])
+    if target[2] > here[2]:
+        stage.move_to(*target)
+    return target
+
+
 @runtime_checkable
 class TactileSensor(Protocol):
     """A GelSight-style sensor: a camera looking at an elastomer gel."""
