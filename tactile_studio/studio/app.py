@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import ipaddress
 import logging
+import signal
 import socket
 import threading
 import time
@@ -244,12 +245,29 @@ class Studio:
         self.close()
 
 
+def _stop_on_signals() -> None:
+    """Ctrl-C and SIGTERM both stop the studio cleanly (the rig is closed).
+
+    Set explicitly: a process started in the background by a non-interactive shell inherits
+    an *ignored* SIGINT, and Python then installs no handler of its own.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def serve(config: StudioConfig, *, announce=print) -> int:
     """Start the studio and serve until Ctrl-C (the CLI's default command)."""
     warning = host_warning(config.host)
     if warning:
         bar = "!" * min(100, len(warning))
         announce(f"{bar}\n{warning}\n{bar}")
+    _stop_on_signals()
     studio = Studio(config).start()
     announce(f"tactile-studio: rig {config.rig}, workspace {Path(config.workspace).resolve()}")
     announce(f"open {studio.url} in a browser (Ctrl-C to stop)")
