@@ -58,7 +58,12 @@ class SimStage:
             raise StageAlarmError("the stage is stopped; call unlock() before moving it again")
         self._state = "moving"
         self._target_mm = target_mm
-        completed = self._world.move(target_mm, stop=self._stop)
+        try:
+            completed = self._world.move(target_mm, stop=self._stop)
+        except BaseException:
+            self._target_mm = self.position_mm
+            self._state = "idle" if not self._stop.is_set() else "locked"
+            raise
         if not completed:
             self._target_mm = self.position_mm
             self._state = "locked"
