@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import socket
 import threading
@@ -181,24 +180,6 @@ def test_collect_job_writes_a_dataset_the_review_panel_reads(tmp_path):
     assert [e.label for e in entries] == ["dataset: one"]
     strip, caption = episode_strip(entries[0].path, 0)
     assert strip.dtype == np.uint8 and "episode 0" in caption
-
-
-def test_job_hints_follow_the_packages(monkeypatch):
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name in ("tactile_studio.model", "tactile_studio.control") else real(name, *a))
-    assert job_defs.train_unavailable() == job_defs.TRAIN_HINT
-    assert job_defs.mpc_unavailable() == job_defs.MODEL_HINT
-    assert job_defs.centroid_unavailable() == job_defs.CONTROL_HINT
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: object())
-    assert job_defs.train_unavailable() is None and job_defs.mpc_unavailable() is None
-    assert job_defs.centroid_unavailable() is None  # every job is wired
-
-    @job_defs.not_wired
-    def placeholder():
-        pass
-
-    assert "placeholder" in job_defs._wiring_hint(placeholder)
 
 
 # -- MPC and the centroid baseline on the studio's rig ------------------------------------------------

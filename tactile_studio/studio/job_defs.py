@@ -14,15 +14,12 @@ key             meaning
 ``plot``        optional ``{"title", "x", "y"}``: a live curve (loss, cost per step)
 ==============  ============================================================
 
-A job function still marked ``@not_wired`` is a placeholder: the panel keeps its button
-disabled with a hint until the package it needs exists and the mark is gone. Every job
-is wired now (collection, training, MPC, the centroid baseline).
+The jobs: collection, training, MPC and the centroid baseline.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import logging
 import math
 import os
@@ -38,47 +35,6 @@ from tactile_studio.errors import ConfigError, TactileStudioError
 from tactile_studio.studio.jobs import Job
 
 log = logging.getLogger(__name__)
-
-TRAIN_HINT = "needs tactile_studio.model: see issue 5"
-MODEL_HINT = "needs a trained model: see issue 5"
-CONTROL_HINT = "needs tactile_studio.control (issue 6)"
-
-
-def not_wired(fn):
-    """Marks a job function that is still a placeholder; its button stays disabled."""
-    fn.not_wired = True
-    return fn
-
-
-def _wiring_hint(fn) -> str | None:
-    if getattr(fn, "not_wired", False):
-        return f"not wired into the studio yet: fill in studio/job_defs.py:{fn.__name__}"
-    return None
-
-
-def _has(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except (ImportError, ValueError):
-        return False
-
-
-def train_unavailable() -> str | None:
-    """Why training cannot run now, or None when it can."""
-    return _wiring_hint(make_train_job) if _has("tactile_studio.model") else TRAIN_HINT
-
-
-def mpc_unavailable() -> str | None:
-    """Why Run MPC cannot run now (the model first, then the controller), or None."""
-    if not _has("tactile_studio.model"):
-        return MODEL_HINT
-    return _wiring_hint(make_mpc_job) if _has("tactile_studio.control") else CONTROL_HINT
-
-
-def centroid_unavailable() -> str | None:
-    """Why the centroid baseline cannot run now, or None."""
-    return _wiring_hint(make_centroid_job) if _has("tactile_studio.control") else CONTROL_HINT
-
 
 def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int = 0, resume: bool = False,
                      lend_rig: Callable[[], contextlib.AbstractContextManager] | None = None) -> Job:

@@ -211,10 +211,8 @@ class JobsPanel:
             self.train_data = gui.add_dropdown("Train on", self._datasets() or ["(no datasets)"])
             state.on("datasets", lambda _: self._refresh_datasets())
             self.train_steps = gui.add_number("Steps", 20000, min=1, step=1)
-            why = job_defs.train_unavailable()
-            self.train_button = gui.add_button("Train", disabled=why is not None, hint=why, icon="brain")
+            self.train_button = gui.add_button("Train", icon="brain")
             self.train_button.on_click(lambda _: self._start(self._train_job))
-            gui.add_markdown(f"<small>Train: {why}</small>" if why else "")
 
         with gui.add_folder("Run toward the active goal"):
             self.mpc_steps = gui.add_number("Control steps", 20, min=1, step=1)
@@ -225,15 +223,10 @@ class JobsPanel:
             state.on("models", lambda _: self._refresh_models())
             self.cem_samples = gui.add_number("CEM samples", 200, min=8, step=1)
             self.cem_iters = gui.add_number("CEM iterations", 3, min=1, step=1)
-            why_mpc, why_centroid = job_defs.mpc_unavailable(), job_defs.centroid_unavailable()
-            self._why = {"mpc": why_mpc, "centroid": why_centroid, "train": why}
-            self.mpc_button = gui.add_button("Run MPC", disabled=why_mpc is not None, hint=why_mpc, icon="target")
+            self.mpc_button = gui.add_button("Run MPC", icon="target")
             self.mpc_button.on_click(lambda _: self._start(self._mpc_job))
-            self.centroid_button = gui.add_button("Centroid baseline", disabled=why_centroid is not None,
-                                                  hint=why_centroid, icon="focus-centered")
+            self.centroid_button = gui.add_button("Centroid baseline", icon="focus-centered")
             self.centroid_button.on_click(lambda _: self._start(self._centroid_job))
-            hints = [f"Run MPC: {why_mpc}" if why_mpc else "", f"Centroid: {why_centroid}" if why_centroid else ""]
-            gui.add_markdown("<small>" + "<br/>".join(h for h in hints if h) + "</small>" if any(hints) else "")
 
         runner.subscribe(self._on_status)
 
@@ -241,8 +234,6 @@ class JobsPanel:
     def _start(self, make: Callable[[], Any]) -> None:
         try:
             self.runner.submit(make())
-        except NotImplementedError as exc:
-            self.state.notify("Not wired yet", str(exc), "warning")
         except TactileStudioError as exc:
             self.state.notify("Cannot start", str(exc), "warning")
 
@@ -307,9 +298,8 @@ class JobsPanel:
         self.bar.color = {"failed": "red", "cancelled": "yellow", "done": "green"}.get(status.state)
         self.cancel_button.disabled = status.state != "running"
         self.collect_button.disabled = status.running
-        for key, button in (("train", self.train_button), ("mpc", self.mpc_button),
-                            ("centroid", self.centroid_button)):
-            button.disabled = status.running or self._why[key] is not None
+        for button in (self.train_button, self.mpc_button, self.centroid_button):
+            button.disabled = status.running
         strip = status.progress.get("strip")
         if strip is not None:
             self.strip.image = strip
