@@ -300,6 +300,7 @@ def test_training_job_trains_and_reports_a_loss_curve(tmp_path):
     reports = []
     result = job.run(reports.append, threading.Event())
     assert (tmp_path / "model" / "model.pt").exists() and result["steps"] == 4
+    assert (tmp_path / "model" / "strip.png").exists() and (tmp_path / "model" / "eval.json").exists()
     assert reports[-1]["fraction"] == 1.0 and reports[-1]["plot"]["x"]
 
 

@@ -27,12 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
     from tqdm import tqdm
 
-    from tactile_studio.model.checkpoint import load_predictor
-    from tactile_studio.model.evaluate import evaluate, strip_for_window, write_png
+    from tactile_studio.model.evaluate import write_report
     from tactile_studio.model.train import TrainConfig, _distributed, train
 
     cfg = TrainConfig(config=args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -54,14 +51,9 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     if rank != 0:
         return 0
-    model = load_predictor(args.out)
-    ev = evaluate(model, args.data)
-    write_png(args.out / "strip.png", strip_for_window(model, args.data))
-    report = {"steps": final.step, "train_loss": final.loss, "val_loss": final.val_loss, "wall_s": final.elapsed_s,
-              "per_step_mse": ev.per_step_mse.tolist(), "per_step_copy_last": ev.per_step_copy_last.tolist(),
-              "ratio_last_step": ev.ratio_at(len(ev.per_step_mse)), "windows": ev.windows}
-    (args.out / "eval.json").write_text(json.dumps(report, indent=2))
+    report = write_report(args.out, args.data, final)
+    mse, copy = report["per_step_mse"], report["per_step_copy_last"]
     print(f"{args.out}/model.pt: {final.step} steps in {final.elapsed_s:.0f} s; held-out MSE at step "
-          f"{len(ev.per_step_mse)}: {ev.per_step_mse[-1]:.5f} vs copy-last {ev.per_step_copy_last[-1]:.5f} "
+          f"{len(mse)}: {mse[-1]:.5f} vs copy-last {copy[-1]:.5f} "
           f"(ratio {report['ratio_last_step']:.2f}); film strip {args.out}/strip.png")
     return 130 if cancel.is_set() else 0

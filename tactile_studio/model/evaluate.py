@@ -99,3 +99,29 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise OSError(f"could not write {path}")
+
+
+def write_report(model_dir: Path, data_dir: Path, final) -> dict:
+    """After training: evaluate the checkpoint in ``model_dir`` on held-out episodes and write
+    ``eval.json`` (per-step MSE vs copy-last) and ``strip.png`` (a film strip) beside it.
+
+    Args:
+        final: the training's last :class:`~tactile_studio.model.train.TrainProgress`.
+
+    Returns:
+        The report written to ``eval.json``.
+    """
+    import json
+
+    from tactile_studio.fileio import atomic_write_bytes
+    from tactile_studio.model.checkpoint import load_predictor
+
+    model_dir, data_dir = Path(model_dir), Path(data_dir)
+    model = load_predictor(model_dir)
+    ev = evaluate(model, data_dir)
+    write_png(model_dir / "strip.png", strip_for_window(model, data_dir))
+    report = {"steps": final.step, "train_loss": final.loss, "val_loss": final.val_loss, "wall_s": final.elapsed_s,
+              "per_step_mse": ev.per_step_mse.tolist(), "per_step_copy_last": ev.per_step_copy_last.tolist(),
+              "ratio_last_step": ev.ratio_at(len(ev.per_step_mse)), "windows": ev.windows}
+    atomic_write_bytes(model_dir / "eval.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
+    return report

@@ -78,6 +78,7 @@ def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int, config: st
     train``; resumes when ``model_dir`` already holds a checkpoint. Training does not touch
     the stage, so it may run while someone jogs.
     """
+    from tactile_studio.model.evaluate import write_report
     from tactile_studio.model.train import TrainConfig, TrainProgress, train
 
     cfg = TrainConfig(config=config, steps=steps, val_every=max(1, min(250, steps // 4)))
@@ -93,6 +94,10 @@ def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int, config: st
 
         final = train(Path(dataset_dir), model_dir, cfg, resume=(model_dir / "model.pt").exists(),
                       progress=on_progress, cancel=cancel)
+        progress({"fraction": 1.0, "text": "evaluating on held-out episodes", "eta_s": None,
+                  "plot": {"title": "validation loss", "x": [h[0] for h in final.history],
+                           "y": [h[2] for h in final.history]}})
+        write_report(model_dir, Path(dataset_dir), final)  # eval.json + strip.png for the Review panel
         return {"model": str(model_dir), "steps": final.step, "val_loss": final.val_loss,
                 "elapsed_s": final.elapsed_s}
 
