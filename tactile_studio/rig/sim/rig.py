@@ -15,10 +15,10 @@ from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
 CONTACT_EPS_MM = 0.01  # indentation below this is not contact (well under the image noise)
 
 
-def pixel_grid(optics: GelOptics) -> PixelGrid:
-    """The optics' pixel centres (sensor frame, mm) as the tasks' 1-D grid: one source of truth."""
-    x_mm, y_mm = optics.pixel_grid_mm()  # (H, W) each
-    return PixelGrid(x_mm=x_mm[0].astype(np.float64), y_mm=y_mm[:, 0].astype(np.float64))
+def pixel_grid(config: OpticsConfig) -> PixelGrid:
+    """Sensor-frame pixel centres (mm): columns grow with +x, rows with -y, origin at the centre."""
+    h, w, s = config.height_px, config.width_px, config.mm_per_px
+    return PixelGrid(x_mm=(np.arange(w) + 0.5 - w / 2) * s, y_mm=(h / 2 - np.arange(h) - 0.5) * s)
 
 
 class SimStage:
@@ -108,7 +108,7 @@ class SimSensor:
     def __init__(self, world: SimWorld, optics: GelOptics):
         self._world = world
         self._optics = optics
-        self._grid = pixel_grid(optics)
+        self._grid = pixel_grid(optics.config)
         self._render_lock = threading.Lock()  # the noise generator is not thread-safe
 
     @property
