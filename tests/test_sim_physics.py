@@ -172,3 +172,13 @@ def test_an_episode_depends_only_on_its_reset_seed_not_on_the_history():
         used.stage.move_by(-4.0, 2.0, 0.0)
         b, pb = episode(used)
     assert np.array_equal(a, b) and np.array_equal(pa, pb)
+
+
+def test_the_tasks_pixel_grid_and_the_optics_grid_agree():
+    from tactile_studio.rig.sim.optics import GelOptics
+    from tactile_studio.rig.sim.rig import pixel_grid
+
+    optics = GelOptics()
+    grid = pixel_grid(optics.config)
+    x_mm, y_mm = optics.pixel_grid_mm()
+    assert np.allclose(grid.x_mm, x_mm[0], atol=1e-5) and np.allclose(grid.y_mm, y_mm[:, 0], atol=1e-5)

@@ -44,7 +44,7 @@ from tactile_studio.control import Controller, ControlStep, Observation
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import fsync_dir
 from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Rig, lift
-from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+from tactile_studio.rig.contact import DepthBand, guarded_stage, in_contact, press_to_contact
 from tactile_studio.rig.images import to_model_image
 
 RUN_FORMAT_VERSION = 1
@@ -137,40 +137,18 @@ def final_metrics(goal: np.ndarray, final: np.ndarray, goal_truth: dict | None, 
     return out
 
 
-class DepthBand:
-    """The z range below first contact the sensor keeps to; it follows the object."""
-
-    def __init__(self, z_contact_mm: float, cfg: RunConfig, z_limits: tuple[float, float]):
-        self.cfg, self.z_limits = cfg, z_limits
-        self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])
-        self.hi = min(z_limits[1], z_contact_mm - cfg.depth_band_mm[0])
-
-    def update(self, force_n: float | None, in_contact: bool) -> None:
-        shift = self.cfg.relief_mm if force_n is not None and force_n > self.cfg.max_force_n else (
-            -self.cfg.relief_mm if not in_contact else 0.0)
-        self.lo = float(np.clip(self.lo + shift, *self.z_limits))
-        self.hi = float(np.clip(self.hi + shift, self.lo, self.z_limits[1]))
-
-
 class RigSession:
     """A rig with its guard and contact test, for one run or one goal capture."""
 
     def __init__(self, rig: Rig, cfg: RunConfig):
         self.rig, self.cfg = rig, cfg
-        has_force = rig.force_n() is not None
-        guard = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
-                            step_mm=1.0)
-        self.stage = GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
+        self.stage = guarded_stage(rig, cfg)
         self.background = rig.sensor.background()
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
         self.band: DepthBand | None = None
 
     def in_contact(self, frame: np.ndarray | None = None) -> bool:
-        force = self.rig.force_n()
-        if force is not None:
-            return force >= self.cfg.contact_force_n
-        frame = self.rig.sensor.read() if frame is None else frame
-        return deviation(frame, self.background) >= self.cfg.contact_deviation
+        return in_contact(self.rig, self.background, self.cfg, frame)
 
     def start(self, rng: np.random.Generator) -> None:
         """Reset (simulator), go to the start pose plus jitter, press until contact and deeper."""
@@ -181,12 +159,7 @@ class RigSession:
         start = rig.start_mm if rig.start_mm is not None else np.asarray(self.stage.position_mm, dtype=float)
         jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
         self.stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
-        while not self.in_contact():
-            here = np.asarray(self.stage.position_mm)
-            if here[2] - cfg.contact_step_mm < limits.z_mm[0]:
-                raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the sensor?")
-            self.stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
-        z_contact = float(self.stage.position_mm[2])
+        z_contact = press_to_contact(self.stage, self.in_contact, cfg)
         self.band = DepthBand(z_contact, cfg, limits.z_mm)
         target = np.asarray(self.stage.position_mm, dtype=float).copy()
         target[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), self.band.lo, self.band.hi)

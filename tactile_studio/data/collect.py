@@ -35,7 +35,7 @@ from tactile_studio.data.resets import ResetHook, default_reset
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
 from tactile_studio.rig.base import lift
-from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+from tactile_studio.rig.contact import DepthBand, guarded_stage, in_contact, press_to_contact
 
 TASK_ACTIONS = {"ball": 15, "stick": 15, "die": 18}  # episode lengths of the authors' configs
 
@@ -108,25 +108,11 @@ class Cancelled(Exception):
     """Raised inside an episode when the cancel event is set; the episode is dropped."""
 
 
-def _contact_now(rig: Rig, cfg: CollectConfig, background: np.ndarray) -> bool:
-    force = rig.force_n()
-    if force is not None:
-        return force >= cfg.contact_force_n
-    return deviation(rig.sensor.read(), background) >= cfg.contact_deviation
-
-
-def _guard(rig: Rig, cfg: CollectConfig) -> GuardedStage:
-    has_force = rig.force_n() is not None
-    guard_cfg = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
-                            step_mm=1.0)
-    return GuardedStage(rig.stage, rig.sensor, guard_cfg, force_n=rig.force_n if has_force else None)
-
-
 def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
                     reset: ResetHook | None = None, cancel: threading.Event | None = None) -> Episode:
     """Run one exploration episode on ``rig`` (see the module docstring) and return it."""
     cfg = cfg.for_task(rig.task)
-    stage = _guard(rig, cfg)
+    stage = guarded_stage(rig, cfg)
     limits = stage.limits
     (reset or default_reset(rig))(rig, rng)
     background = rig.sensor.background()
@@ -139,17 +125,10 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
             raise Cancelled
 
     # Press down until contact, then a random depth further.
-    while not _contact_now(rig, cfg, background):
-        check_cancel()
-        here = np.asarray(stage.position_mm)
-        if here[2] - cfg.contact_step_mm < limits.z_mm[0]:
-            raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the start pose?")
-        stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
-    z_contact = float(stage.position_mm[2])
-    z_lo = max(limits.z_mm[0], z_contact - cfg.depth_band_mm[1])
-    z_hi = min(limits.z_mm[1], z_contact - cfg.depth_band_mm[0])
+    z_contact = press_to_contact(stage, lambda: in_contact(rig, background, cfg), cfg, check=check_cancel)
+    band = DepthBand(z_contact, cfg, limits.z_mm)
     commanded = np.asarray(stage.position_mm, dtype=float).copy()
-    commanded[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), z_lo, z_hi)
+    commanded[2] = band.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
     stage.move_to_holding_depth(*commanded)
     commanded = np.asarray(stage.position_mm, dtype=float)
 
@@ -165,8 +144,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
         times.append(rig.clock_s() - t0)
         force = rig.force_n()
         forces.append(np.nan if force is None else force)
-        contacts.append(force >= cfg.contact_force_n if force is not None
-                        else deviation(frame, background) >= cfg.contact_deviation)
+        contacts.append(in_contact(rig, background, cfg, frame))
         truths.append(rig.ground_truth())
 
     observe()
@@ -176,19 +154,9 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
         if t % cfg.action_repeat == 0:
             action = np.array([*rng.uniform(-cfg.action_xy_mm, cfg.action_xy_mm, size=2),
                                rng.uniform(-cfg.action_z_mm, cfg.action_z_mm)])
-        # The depth band follows the object's top: a die tipping onto an edge rises into
-        # the gel (too much force: back off), a ball rolling off the bowl's rim drops away.
-        force = rig.force_n()
-        if force is not None and force > cfg.max_force_n:
-            shift = cfg.relief_mm
-        elif not contacts[-1]:
-            shift = -cfg.relief_mm
-        else:
-            shift = 0.0
-        z_lo = float(np.clip(z_lo + shift, limits.z_mm[0], limits.z_mm[1]))
-        z_hi = float(np.clip(z_hi + shift, z_lo, limits.z_mm[1]))
+        band.update(rig.force_n(), contacts[-1])  # the band follows the object's top
         target = limits.clip(commanded + action)
-        target[2] = np.clip(target[2], z_lo, z_hi)
+        target[2] = band.clip(target[2])
         target = stage.move_to_holding_depth(*target)
         actions.append((target - commanded).astype(np.float32))
         commanded = target

@@ -1,0 +1,84 @@
+"""Keeping in contact: the pieces data collection and controller runs share.
+
+The guard for a rig (force where it has a load cell, else image deviation), the contact
+test, pressing down until contact, and the depth band that follows the object's top.
+Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` carry the settings
+(:class:`ContactSettings`), so both protocols behave the same way on the same rig.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from tactile_studio.errors import RecordingError
+from tactile_studio.rig.base import Rig
+from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+
+
+class ContactSettings(Protocol):
+    contact_step_mm: float  # descent step while looking for contact
+    contact_force_n: float  # contact where a load cell reads above this...
+    contact_deviation: float  # ...or, without one, where the image deviates this much (levels)
+    max_force_n: float  # the guard refuses downward moves above this
+    max_deviation: float  # the image-based guard limit (levels), for rigs without force
+    depth_band_mm: tuple[float, float]  # z stays this far below first contact
+    relief_mm: float  # the band's shift when the force is too high or contact is lost
+
+
+def guarded_stage(rig: Rig, cfg: ContactSettings) -> GuardedStage:
+    """The rig's stage behind the contact guard (force limit where the rig measures force)."""
+    has_force = rig.force_n() is not None
+    guard = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
+                        step_mm=1.0)
+    return GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
+
+
+def in_contact(rig: Rig, background: np.ndarray, cfg: ContactSettings, frame: np.ndarray | None = None) -> bool:
+    """The protocol's contact test: the load cell where there is one, else the image."""
+    force = rig.force_n()
+    if force is not None:
+        return force >= cfg.contact_force_n
+    frame = rig.sensor.read() if frame is None else frame
+    return deviation(frame, background) >= cfg.contact_deviation
+
+
+def press_to_contact(stage: GuardedStage, touching: Callable[[], bool], cfg: ContactSettings,
+                     check: Callable[[], None] | None = None) -> float:
+    """Step down by ``cfg.contact_step_mm`` until ``touching()``; returns the z of first contact.
+
+    ``check`` runs before each step (a cancel flag may raise there).
+    """
+    limits = stage.limits
+    while not touching():
+        if check is not None:
+            check()
+        here = np.asarray(stage.position_mm)
+        if here[2] - cfg.contact_step_mm < limits.z_mm[0]:
+            raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the sensor?")
+        stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
+    return float(stage.position_mm[2])
+
+
+class DepthBand:
+    """The z range below first contact the sensor keeps to; it follows the object.
+
+    A die tipping onto an edge rises into the gel (too much force: the band moves up); a
+    ball rolling off the bowl's rim drops away (contact lost: the band moves down).
+    """
+
+    def __init__(self, z_contact_mm: float, cfg: ContactSettings, z_limits: tuple[float, float]):
+        self.cfg, self.z_limits = cfg, z_limits
+        self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])
+        self.hi = min(z_limits[1], z_contact_mm - cfg.depth_band_mm[0])
+
+    def update(self, force_n: float | None, touching: bool) -> None:
+        shift = self.cfg.relief_mm if force_n is not None and force_n > self.cfg.max_force_n else (
+            -self.cfg.relief_mm if not touching else 0.0)
+        self.lo = float(np.clip(self.lo + shift, *self.z_limits))
+        self.hi = float(np.clip(self.hi + shift, self.lo, self.z_limits[1]))
+
+    def clip(self, z_mm: float) -> float:
+        return float(np.clip(z_mm, self.lo, self.hi))
