@@ -41,8 +41,10 @@ def test_ball_results_match_the_schema(tmp_path):
     results = run_task(BenchConfig(task="ball", seed=3, **TINY), predictor, tmp_path, model_name="fake-shift")
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(results))
-    check_schema(on_disk, "ball", 2, ("mpc", "centroid", "centroid_p"))
+    check_schema(on_disk, "ball", 2, ("mpc", "mpc_gd", "centroid", "centroid_p"))
     assert on_disk["model"] == "fake-shift" and on_disk["replan_s"]["median"] > 0
+    assert on_disk["replan_s"] == on_disk["replan_s_by_controller"]["mpc"]
+    assert on_disk["replan_s_by_controller"]["mpc_gd"]["count"] == on_disk["replan_s"]["count"]
     assert on_disk["config"]["centroid"]["mode"] == "fixed" and on_disk["config"]["centroid_p"]["mode"] == "proportional"
     assert on_disk["config"]["torch_threads"] >= 1
     for name in ("table1.md", "fig_l2.png", "fig_mse.png"):
@@ -50,7 +52,8 @@ def test_ball_results_match_the_schema(tmp_path):
     assert cv2.imread(str(tmp_path / "fig_l2.png")).shape == (420, 640, 3)
     table = (tmp_path / "table1.md").read_text()
     assert "tactile MPC" in table and "centroid baseline (paper: fixed step)" in table
-    assert "proportional centroid (not in the paper)" in table
+    assert "proportional centroid (not in the paper)" in table and "gradient refinement" in table
+    assert read_run(tmp_path / on_disk["controllers"]["mpc_gd"]["episodes"][0]["run"]).controller == "mpc_gd"
     run = read_run(tmp_path / on_disk["controllers"]["mpc"]["episodes"][1]["run"])
     assert run.goal_truth["centroid_mm"] is not None and run.steps == 3
     # both controllers saw the same goal
@@ -137,3 +140,17 @@ def test_bench_command_runs_a_subset_and_reports_threads(tmp_path, capsys):
     results = json.loads((tmp_path / "b" / "results.json").read_text())
     check_schema(results, "ball", 1, ("centroid_p",))
     assert main(["bench", "--task", "ball", "--threads", "0", "--out", str(tmp_path / "c")]) == 2
+
+
+def test_front_ends_start_from_the_tuned_mpc_config():
+    """The bench and mpc commands once built CEMConfig() afresh and planned with the paper's
+    initial std (1.0) instead of the tuned 0.5 that MPCConfig() documents."""
+    from tactile_studio.cli import build_parser
+    from tactile_studio.commands.bench import _config
+
+    args = build_parser().parse_args(["bench", "--task", "ball", "--out", "x"])
+    assert _config(args).mpc == MPCConfig()
+    args = build_parser().parse_args(["bench", "--out", "x", "--samples", "40", "--refine-steps", "5"])
+    cfg = _config(args)
+    assert cfg.mpc.cem.samples == 40 and cfg.mpc.cem.init_std == MPCConfig().cem.init_std
+    assert cfg.refine_steps == 5

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from tactile_studio.control import Observation
 from tactile_studio.control.cem import CEMConfig
@@ -55,8 +56,53 @@ def test_weights_and_config_checks():
     np.testing.assert_array_equal(frame_weights(4, 10.0), [1, 1, 1, 10])
     with pytest.raises(ConfigError, match="multiple"):
         MPCConfig(horizon=10, action_repeat=3)
+    with pytest.raises(ConfigError, match="refine_steps"):
+        MPCConfig(refine_steps=-1)
+    with pytest.raises(ConfigError, match="refine_lr"):
+        MPCConfig(refine_lr=0)
+    tuned = MPCConfig()
+    assert tuned.overridden(cem={"samples": None}, warm_start=None) == tuned
+    changed = tuned.overridden(cem={"samples": 17}, refine_steps=3)
+    assert (changed.cem.samples, changed.refine_steps, changed.cem.init_std) == (17, 3, tuned.cem.init_std)
     with pytest.raises(ConfigError, match="reset"):
         TactileMPC(ShiftPredictor(), rng=np.random.default_rng(0)).act(Observation(frame=frame(30)))
+
+
+def test_gradient_refinement_improves_on_a_weak_cem_plan():
+    """A starved CEM (8 samples, 1 iteration) leaves a poor plan; Adam through the predictor
+    lowers its cost, keeps it inside the bounds, and the returned frames are the plan's."""
+    cem = CEMConfig(samples=8, elites=4, iterations=1)
+    common = dict(zero_first_action=False, cem=cem)
+    steps = {}
+    for refine in (0, 30):
+        predictor = ShiftPredictor()
+        mpc = TactileMPC(predictor, MPCConfig(refine_steps=refine, refine_lr=0.1, **common),
+                         rng=np.random.default_rng(0))
+        mpc.reset(frame(44))
+        steps[refine] = (mpc, mpc.act(Observation(frame=frame(32), step=0)))
+    (plain, cem_only), (refined_mpc, refined) = steps[0], steps[30]
+    assert (plain.name, refined_mpc.name) == ("mpc", "mpc_gd")
+    assert refined.info["cem_cost"] == pytest.approx(cem_only.cost)  # the same CEM draw
+    assert refined.cost < 0.8 * cem_only.cost
+    assert np.all(np.abs(refined.plan_mm) <= refined_mpc.bounds_mm + 1e-5)
+    # the frames shown are the returned plan's prediction
+    replay = refined_mpc.predictor.rollout(refined_mpc.predictor.encode_context(*refined_mpc.context()),
+                                           torch.from_numpy(refined.plan_mm[None].astype(np.float32)))
+    expect = (replay[0].clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    assert np.abs(expect.astype(int) - refined.predicted.astype(int)).max() <= 1
+
+
+def test_refinement_leaves_the_model_weights_alone():
+    model = pytest.importorskip("tactile_studio.model.predictor")
+    net = model.TactilePredictor(model.config_for("tiny"), action_std_mm=(3.5, 3.5, 0.3), task="ball").eval()
+    before = [p.detach().clone() for p in net.parameters()]
+    mpc = TactileMPC(net, MPCConfig(cem=CEMConfig(samples=8, elites=4), refine_steps=3, zero_first_action=False),
+                     rng=np.random.default_rng(0))
+    mpc.reset(frame(40))
+    step = mpc.act(Observation(frame=frame(32), step=0))
+    assert step.cost <= step.info["cem_cost"] + 1e-9
+    for old, new in zip(before, net.parameters(), strict=True):
+        assert new.grad is None and torch.equal(old, new.detach())
 
 
 @pytest.mark.parametrize("warm_start", [False, True])

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from tactile_studio.control import Observation
-from tactile_studio.control.cem import CEMConfig
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
 from tactile_studio.model.checkpoint import count_parameters
 from tactile_studio.model.predictor import TactilePredictor, config_for
@@ -45,8 +44,8 @@ def _frames(task: str, seed: int) -> list[np.ndarray]:
 def time_replans(model: TactilePredictor, frames: list[np.ndarray], *, replans: int, samples: int = 100,
                  iterations: int = 3, horizon: int = 15, seed: int = 0) -> list[float]:
     """Wall seconds of each of ``replans`` MPC steps with ``model``."""
-    cfg = MPCConfig(horizon=horizon, cem=CEMConfig(iterations=iterations, samples=samples),
-                    zero_first_action=False)
+    cfg = MPCConfig(horizon=horizon, zero_first_action=False).overridden(
+        cem={"iterations": iterations, "samples": samples})
     mpc = TactileMPC(model, cfg, rng=np.random.default_rng(seed))
     mpc.reset(frames[-1])
     out = []

@@ -37,15 +37,17 @@ from tactile_studio.bench.goals import GoalConfig, make_goal
 from tactile_studio.bench.plots import threshold_plot, write_png
 from tactile_studio.control.centroid import CentroidConfig, CentroidController
 from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, write_run
-from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.control.mpc import REFINE_STEPS, MPCConfig, TactileMPC
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig import SIM_TASKS, open_rig
 
-CONTROLLERS = ("mpc", "centroid", "centroid_p")
+CONTROLLERS = ("mpc", "mpc_gd", "centroid", "centroid_p")
+MPC_CONTROLLERS = ("mpc", "mpc_gd")
 PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centroid": 8.86},
          "die": {"mpc": 0.866, "centroid": 0.466}}  # Table 1: median L2 mm (ball, stick), success (die)
-LABELS = {"mpc": "tactile MPC", "centroid": "centroid baseline (paper: fixed step)",
+LABELS = {"mpc": "tactile MPC", "mpc_gd": "tactile MPC + gradient refinement (not in the paper)",
+          "centroid": "centroid baseline (paper: fixed step)",
           "centroid_p": "proportional centroid (not in the paper)"}
 
 
@@ -58,7 +60,8 @@ class BenchConfig:
     seed: int = 0
     controllers: tuple[str, ...] = CONTROLLERS
     run: RunConfig = field(default_factory=RunConfig)
-    mpc: MPCConfig = field(default_factory=MPCConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)  # "mpc" runs it without refinement
+    refine_steps: int = REFINE_STEPS  # "mpc_gd": cfg.mpc with this many refinement steps
     centroid_step_mm: float | None = None  # centroid: signed step (sign * step_mm); None: centroid.TASK_STEPS
     centroid_gain_mm_per_px: float | None = None  # centroid_p: gain; None: the tuned centroid.TASK_GAINS
     goals: GoalConfig = field(default_factory=GoalConfig)
@@ -91,10 +94,11 @@ def median_or_none(values: list[float | None]) -> float | None:
 
 
 def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator):
-    if name == "mpc":
+    if name in MPC_CONTROLLERS:
         if predictor is None:
-            raise ConfigError("the MPC controller needs a predictor (--model)")
-        return TactileMPC(predictor, cfg.mpc, rng=rng, task=cfg.task)
+            raise ConfigError(f"the {name} controller needs a predictor (--model)")
+        refine = cfg.refine_steps if name == "mpc_gd" else 0
+        return TactileMPC(predictor, replace(cfg.mpc, refine_steps=refine), rng=rng, task=cfg.task)
     return CentroidController(centroid_config(name, cfg))
 
 
@@ -120,7 +124,7 @@ def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: s
     """
     out = None if out_dir is None else Path(out_dir)
     per: dict[str, list[dict]] = {c: [] for c in cfg.controllers}
-    replan: list[float] = []
+    replan: dict[str, list[float]] = {c: [] for c in cfg.controllers if c in MPC_CONTROLLERS}
     with open_rig(f"sim:{cfg.task}", seed=cfg.seed) as rig:
         for i in range(cfg.episodes):
             goal = make_goal(rig, np.random.default_rng([cfg.seed, i, 0]), goal_cfg=cfg.goals, run_cfg=cfg.run)
@@ -139,8 +143,8 @@ def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: s
                                   "goal_face": goal.truth["die_top_face"], "final_face": final.get("die_top_face"),
                                   "deflection_err_deg": m.get("deflection_err_deg"),
                                   "run": None if run_dir is None else str(run_dir.relative_to(out))})
-                if name == "mpc":
-                    replan.extend(record.arrays["replan_s"][record.arrays["planned"]].tolist())
+                if name in replan:
+                    replan[name].extend(record.arrays["replan_s"][record.arrays["planned"]].tolist())
                 if progress is not None:
                     progress(cfg.task, i, name, record)
     results = summarise(cfg, per, replan, model_name)
@@ -149,7 +153,15 @@ def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: s
     return results
 
 
-def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: list[float], model_name: str) -> dict:
+def _replan_summary(seconds: list[float]) -> dict:
+    r = np.asarray(seconds, dtype=float)
+    return {"median": float(np.median(r)) if r.size else None,
+            "p90": float(np.percentile(r, 90)) if r.size else None, "count": int(r.size)}
+
+
+def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, list[float]],
+              model_name: str) -> dict:
+    """The results dictionary; ``replan_s`` is the paper planner's ("mpc", else "mpc_gd")."""
     controllers = {}
     for name, eps in per.items():
         success = [e["success"] for e in eps]
@@ -163,15 +175,17 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: list[float],
             if cfg.task == "stick" else None,
             "episodes": eps,
         }
-    r = np.asarray(replan, dtype=float)
+    by_controller = {name: _replan_summary(v) for name, v in replan.items()}
+    main = by_controller.get("mpc") or by_controller.get("mpc_gd") or _replan_summary([])
     return {
         "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "model": model_name,
         "controllers": controllers,
-        "replan_s": {"median": float(np.median(r)) if r.size else None,
-                     "p90": float(np.percentile(r, 90)) if r.size else None, "count": int(r.size)},
+        "replan_s": main,
+        "replan_s_by_controller": by_controller,
         "date": _dt.date.today().isoformat(),
         "paper": PAPER[cfg.task],
-        "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "horizon": cfg.mpc.horizon_for(cfg.task),
+        "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "mpc_gd_refine_steps": cfg.refine_steps,
+                   "horizon": cfg.mpc.horizon_for(cfg.task),
                    "centroid": _centroid_summary("centroid", cfg), "centroid_p": _centroid_summary("centroid_p", cfg),
                    "torch_threads": torch.get_num_threads(),
                    "goals": asdict(cfg.goals)},
@@ -227,10 +241,11 @@ def table_markdown(all_results: list[dict]) -> str:
         for name, c in r["controllers"].items():
             lines.append(f"| {r['task']} | {LABELS[name]} | {_fmt(c['median_l2_mm'], '.2f')} | "
                          f"{_fmt(c['p90_l2_mm'], '.2f')} | {_fmt(c['median_mse'], '.5f')} | {len(c['episodes'])} |")
-    rp = [(r["task"], r["replan_s"]) for r in all_results if r["replan_s"]["median"] is not None]
+    rp = [(f"{r['task']} {name}", s) for r in all_results
+          for name, s in r.get("replan_s_by_controller", {"mpc": r["replan_s"]}).items() if s["median"] is not None]
     if rp:
         lines.append("")
-        lines.append("MPC replan time: " + "; ".join(f"{t} median {s['median']:.3f} s, p90 {s['p90']:.3f} s"
+        lines.append("Replan time: " + "; ".join(f"{t} median {s['median']:.3f} s, p90 {s['p90']:.3f} s"
                                                     for t, s in rp))
     return "\n".join(lines) + "\n"
 
@@ -265,7 +280,8 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
     for task in tasks:
         cfg = replace(base, task=task)
         name = model or task
-        predictor = load(name) if ("mpc" in cfg.controllers and load is not None) else None
+        wants_model = any(c in MPC_CONTROLLERS for c in cfg.controllers)
+        predictor = load(name) if (wants_model and load is not None) else None
         folder = out if len(tasks) == 1 else out / task
         results.append(run_task(cfg, predictor, folder, model_name=name, progress=progress))
     if len(tasks) > 1:

@@ -17,9 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "bench",
         help="reproduce Table 1: tactile MPC vs the centroid baseline on the simulated rig",
         description="For each episode, make a goal as a user would (press, random in-contact moves, "
-        "capture), reset to another random start, and run every controller on it: tactile MPC, the "
-        "paper's fixed-step centroid baseline and (an extra row, not in the paper) the proportional "
-        "centroid controller; write results.json, table1.md, fig_l2.png, fig_mse.png and every run "
+        "capture), reset to another random start, and run every controller on it: tactile MPC, "
+        "tactile MPC with gradient refinement (not in the paper), the paper's fixed-step centroid "
+        "baseline and (not in the paper) the proportional centroid controller; write results.json, table1.md, fig_l2.png, fig_mse.png and every run "
         "under runs/.",
     )
     p.add_argument("--task", choices=[*TASKS, "all"], default="ball")
@@ -27,12 +27,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="output directory (must not exist yet)")
     p.add_argument("--model", default=None, help="predictor name or checkpoint (default: the task's bundled model)")
-    p.add_argument("--controllers", default="mpc,centroid,centroid_p",
-                   help="comma-separated subset of: mpc, centroid (the paper's fixed-step baseline), centroid_p "
-                   "(proportional, not in the paper) (default all three)")
+    p.add_argument("--controllers", default="mpc,mpc_gd,centroid,centroid_p",
+                   help="comma-separated subset of: mpc (the paper's CEM planner), mpc_gd (the same plus gradient "
+                   "refinement of CEM's best plans, not in the paper), centroid (the paper's fixed-step baseline), "
+                   "centroid_p (proportional, not in the paper) (default all four)")
     p.add_argument("--steps", type=int, default=20, help="control steps per episode (default 20)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100, paper text)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help="the mpc_gd controller's Adam steps polishing CEM's best plans through the model (default 20)")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
     p.add_argument("--threads", type=int, default=None,
@@ -47,16 +50,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _config(args: argparse.Namespace):
     from tactile_studio.bench.table1 import BenchConfig
-    from tactile_studio.control.cem import CEMConfig
     from tactile_studio.control.episode import RunConfig
     from tactile_studio.control.mpc import MPCConfig
 
-    overrides = {k: v for k, v in (("samples", args.samples), ("iterations", args.iterations),
-                                   ("noise_beta", args.noise_beta)) if v is not None}
-    cem = dataclasses.replace(CEMConfig(), **overrides)
+    mpc = MPCConfig().overridden(
+        warm_start=args.warm_start or None,
+        cem={"samples": args.samples, "iterations": args.iterations, "noise_beta": args.noise_beta})
+    if args.refine_steps is not None and args.refine_steps < 1:
+        raise ConfigError(f"--refine-steps must be at least 1 (the mpc controller is the one without), "
+                          f"got {args.refine_steps}")
+    refine = {} if args.refine_steps is None else {"refine_steps": args.refine_steps}
     controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     return BenchConfig(task="ball", episodes=args.episodes, seed=args.seed, controllers=controllers,
-                       run=RunConfig(steps=args.steps), mpc=MPCConfig(cem=cem, warm_start=args.warm_start))
+                       run=RunConfig(steps=args.steps), mpc=mpc, **refine)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
     print(table_markdown(results))
     print(f"torch threads: {threads}")
     for r in results:
-        s = r["replan_s"]
-        if s["median"] is not None:
-            print(f"{r['task']}: MPC replan time median {s['median']:.3f} s, p90 {s['p90']:.3f} s "
-                  f"({s['count']} replans)")
+        for name, s in r["replan_s_by_controller"].items():
+            if s["median"] is not None:
+                print(f"{r['task']}: {name} replan time median {s['median']:.3f} s, p90 {s['p90']:.3f} s "
+                      f"({s['count']} replans)")
     print(f"wrote {args.out}")
     return 0
 

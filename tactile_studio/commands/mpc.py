@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
+    p.add_argument("--refine-steps", type=int, default=None,
+                   help="polish CEM's best plans by this many Adam steps through the model (not in the paper; "
+                   "default 0: the paper's CEM alone; 20 is the tuned value)")
     p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
@@ -39,11 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def build_controller(args: argparse.Namespace, task: str | None):
     """The controller the arguments ask for."""
-    import dataclasses
 
     import numpy as np
 
-    from tactile_studio.control.cem import CEMConfig
     from tactile_studio.control.centroid import CentroidConfig, CentroidController
     from tactile_studio.control.mpc import MPCConfig, TactileMPC
 
@@ -53,11 +54,10 @@ def build_controller(args: argparse.Namespace, task: str | None):
     from tactile_studio.bench.table1 import load_model
 
     predictor = load_model(args.model or task or "ball")
-    cem = CEMConfig()
-    overrides = {k: v for k, v in (("samples", args.samples), ("iterations", args.iterations)) if v is not None}
-    if overrides:
-        cem = dataclasses.replace(cem, **overrides)
-    return TactileMPC(predictor, MPCConfig(cem=cem, warm_start=args.warm_start),
+    config = MPCConfig().overridden(
+        warm_start=args.warm_start or None, refine_steps=args.refine_steps,
+        cem={"samples": args.samples, "iterations": args.iterations})
+    return TactileMPC(predictor, config,
                       rng=np.random.default_rng([args.seed, 2]), task=task)
 
 

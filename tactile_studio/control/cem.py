@@ -78,12 +78,17 @@ class CEMResult:
         std: (T, D) the per-dimension std of the final distribution.
         iteration_costs: the best cost of each iteration (diagnostics, film-strip captions).
         evaluations: how many sequences the cost callable scored.
+        top: (E, T, D) the ``elites`` lowest-cost sequences of all iterations, best first
+            (``top[0]`` is ``best``); what a local refinement starts from.
+        top_costs: (E,) their costs.
     """
 
     best: np.ndarray
     best_cost: float
     mean: np.ndarray
     std: np.ndarray
+    top: np.ndarray
+    top_costs: np.ndarray
     iteration_costs: list[float] = field(default_factory=list)
     evaluations: int = 0
 
@@ -209,6 +214,7 @@ class CEM:
             cov = np.diag(std0.reshape(-1) ** 2)  # (T*D, T*D)
         std = std0.reshape(-1).copy()  # (T*D,)
         best, best_cost, history, evals = mean.reshape(shape).copy(), math.inf, [], 0
+        top, top_costs = np.empty((0, *shape)), np.empty(0)
         for _ in range(cfg.iterations):
             z = self._standard_noise(cfg.samples, horizon, dim)  # (N, T*D)
             if cfg.covariance == "full":
@@ -226,6 +232,10 @@ class CEM:
             if costs[order[0]] < best_cost:
                 best_cost, best = float(costs[order[0]]), x[order[0]].copy()
             history.append(float(costs[order[0]]))
+            top = np.concatenate([top, x[order[: cfg.elites]]])
+            top_costs = np.concatenate([top_costs, costs[order[: cfg.elites]]])
+            keep = np.argsort(top_costs, kind="stable")[: cfg.elites]
+            top, top_costs = top[keep], top_costs[keep]
             elites = x[order[: cfg.elites]].reshape(cfg.elites, k)  # (E, T*D)
             a = cfg.smoothing
             mean = a * mean + (1 - a) * elites.mean(axis=0)
@@ -238,7 +248,7 @@ class CEM:
             else:
                 std = np.maximum(a * std + (1 - a) * elites.std(axis=0, ddof=1 if cfg.elites > 1 else 0), cfg.min_std)
         return CEMResult(best=best, best_cost=best_cost, mean=mean.reshape(shape), std=std.reshape(shape),
-                         iteration_costs=history, evaluations=evals)
+                         top=top, top_costs=top_costs, iteration_costs=history, evaluations=evals)
 
 
 def _cholesky(cov: np.ndarray) -> np.ndarray:

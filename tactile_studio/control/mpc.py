@@ -23,6 +23,7 @@ The predictor is anything with the interface of ``tactile_studio.model`` (see do
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -38,6 +39,9 @@ from tactile_studio.rig.images import to_model_image
 
 TASK_HORIZON = {"ball": 15, "stick": 15, "die": 18}  # H of the authors' configs (x action_repeat 3)
 TASK_SAMPLES = {"ball": 400, "stick": 200, "die": 200}  # the authors' configs; the paper text says 100
+# Adam steps of the gradient refinement when it is on: on 10 held-out ball goals the median
+# final L2 went 0.23 mm (CEM alone) -> 0.09 (20 steps) -> 0.10 (40 steps) (docs/control.md).
+REFINE_STEPS = 20
 
 
 def default_threads(cpu_count: int | None = None) -> int:
@@ -78,6 +82,12 @@ class MPCConfig:
     plan_z: bool = True  # plan the z displacement too (False: z actions are 0, depth is held)
     action_bounds_mm: tuple[float, float, float] | None = None  # +- per axis; None: the predictor's
     batch_size: int | None = None  # samples per rollout call; None: all at once
+    # Gradient refinement after CEM (CEM-GD, Bharadhwaj et al. 2020; not in the paper): the
+    # predictor is differentiable, so the best CEM sequences are polished by Adam on the same
+    # cost before the first action is taken. 0 steps: the paper's planner.
+    refine_steps: int = 0  # REFINE_STEPS is the tuned value
+    refine_lr: float = 0.05  # Adam step in normalised action units (0.1 was worse on the ball)
+    refine_top: int = 4  # how many of the best CEM samples are refined (one batch)
 
     def __post_init__(self) -> None:
         if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
@@ -91,6 +101,26 @@ class MPCConfig:
             raise ConfigError(f"MPCConfig.last_frame_weight must be >= 0, got {self.last_frame_weight!r}")
         if self.batch_size is not None and self.batch_size < 1:
             raise ConfigError(f"MPCConfig.batch_size must be positive or None, got {self.batch_size!r}")
+        for name in ("refine_steps", "refine_top"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "refine_steps" else 1):
+                raise ConfigError(f"MPCConfig.{name} must be a {'non-negative' if name == 'refine_steps' else 'positive'}"
+                                  f" integer, got {v!r}")
+        if not (isinstance(self.refine_lr, (int, float)) and self.refine_lr > 0):
+            raise ConfigError(f"MPCConfig.refine_lr must be a positive number, got {self.refine_lr!r}")
+
+    def overridden(self, *, cem: dict | None = None, **fields) -> MPCConfig:
+        """This config with some fields and CEM settings changed; ``None`` values are ignored.
+
+        Every front end (the ``mpc`` and ``bench`` commands, the studio) builds its config
+        this way, from ``MPCConfig()``, so none of them falls back to :class:`CEMConfig`'s
+        own defaults, which are the paper's and not the tuned ones above.
+        """
+        cem_changes = {k: v for k, v in (cem or {}).items() if v is not None}
+        changes = {k: v for k, v in fields.items() if v is not None}
+        if cem_changes:
+            changes["cem"] = dataclasses.replace(self.cem, **cem_changes)
+        return dataclasses.replace(self, **changes) if changes else self
 
     def horizon_for(self, task: str | None) -> int:
         return self.horizon if self.horizon is not None else TASK_HORIZON.get(task or "", 15)
@@ -113,12 +143,11 @@ class TactileMPC:
         task: the task name, for the default horizon (default: ``predictor.task``).
     """
 
-    name = "mpc"
-
     def __init__(self, predictor, config: MPCConfig | None = None, *, rng: np.random.Generator,
                  task: str | None = None):
         self.predictor = predictor
         self.config = config or MPCConfig()
+        self.name = "mpc_gd" if self.config.refine_steps else "mpc"  # the controller's name in runs
         self.task = task if task is not None else getattr(predictor, "task", None)
         self.horizon = self.config.horizon_for(self.task)  # H
         if self.horizon % self.config.action_repeat:
@@ -188,40 +217,80 @@ class TactileMPC:
         if self.config.zero_first_action and obs.step == 0:
             return ControlStep(action_mm=np.zeros(3), info={"zero_first_action": True})
         t0 = time.perf_counter()
-        goal = self._goal  # (1, 3, h, w), on the predictor's device
-        device = goal.device
-        weights = torch.from_numpy(self.weights.astype(np.float32)).to(device)  # (H,)
-        best = {"cost": np.inf, "frames": None}
-        batch = self.config.batch_size
+        best = {"cost": np.inf, "frames": None, "plan": None}
+        bound = self.bounds_mm / self.std_mm  # (3,) normalised
         with torch.no_grad():
             ctx, past = self.context()
+            device = self._goal.device
             state = self.predictor.encode_context(ctx.to(device), past.to(device))
 
             def cost_fn(normalised: np.ndarray) -> np.ndarray:
-                steps = torch.from_numpy(self.to_steps_mm(normalised).astype(np.float32)).to(device)  # (N, H, 3)
-                chunks = [steps] if batch is None else torch.split(steps, batch)
-                frames = torch.cat([self.predictor.rollout(state, chunk) for chunk in chunks])  # (N, H, 3, h, w)
-                mse = ((frames - goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
-                costs = (mse * weights).sum(dim=1).cpu().numpy().astype(float)  # (N,)
+                costs, frames = self._costs(state, torch.from_numpy(normalised.astype(np.float32)).to(device))
+                costs = costs.cpu().numpy().astype(float)  # (N,)
                 i = int(np.argmin(costs))
                 if costs[i] < best["cost"]:  # keep the frames of the best sample seen: no extra rollout
-                    best["cost"], best["frames"] = float(costs[i]), frames[i].clone()
+                    best.update(cost=float(costs[i]), frames=frames[i].clone(), plan=normalised[i].copy())
                 return costs
 
-            bound = self.bounds_mm / self.std_mm  # (3,) normalised
             init = None
             if self.config.warm_start and self._prev_mean is not None:
                 init = self._prev_mean  # already moved one step on (see _shift_fraction)
             result = self.planner.optimize(cost_fn, horizon=self.blocks, dim=3, lower=-bound, upper=bound,
                                            init_mean=init)
+        cem_cost = float(result.best_cost)
+        if self.config.refine_steps:
+            self._refine(state, result.top[: self.config.refine_top], bound, best)
         self._prev_mean = self._shift_fraction(result.mean)
-        plan_mm = self.to_steps_mm(result.best[None])[0]  # (H, 3)
+        plan_mm = self.to_steps_mm(best["plan"][None])[0]  # (H, 3)
         predicted = None
         if best["frames"] is not None:
             predicted = (best["frames"].clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         return ControlStep(action_mm=plan_mm[0].copy(), plan_mm=plan_mm, predicted=predicted,
-                           cost=float(result.best_cost), replan_s=time.perf_counter() - t0,
-                           info={"cem_costs": result.iteration_costs, "evaluations": result.evaluations})
+                           cost=float(best["cost"]), replan_s=time.perf_counter() - t0,
+                           info={"cem_costs": result.iteration_costs, "cem_cost": cem_cost,
+                                 "evaluations": result.evaluations})
+
+    def _costs(self, state: dict, normalised: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, blocks, 3) normalised plans -> their costs (N,) and predicted frames (N, H, 3, h, w).
+
+        Differentiable in ``normalised`` when called with gradients enabled.
+        """
+        mm = normalised * torch.from_numpy(self.std_mm.astype(np.float32)).to(normalised.device)
+        if not self.config.plan_z:
+            mm = mm * torch.tensor([1.0, 1.0, 0.0], device=mm.device)
+        steps = torch.repeat_interleave(mm, self.config.action_repeat, dim=1)  # (N, H, 3)
+        batch = self.config.batch_size
+        chunks = [steps] if batch is None else torch.split(steps, batch)
+        frames = torch.cat([self.predictor.rollout(state, chunk) for chunk in chunks])  # (N, H, 3, h, w)
+        mse = ((frames - self._goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
+        weights = torch.from_numpy(self.weights.astype(np.float32)).to(mse.device)
+        return (mse * weights).sum(dim=1), frames
+
+    def _refine(self, state: dict, starts: np.ndarray, bound: np.ndarray, best: dict) -> None:
+        """Polish ``starts`` (K, blocks, 3) by Adam on the cost through the predictor; update ``best``.
+
+        The predictor's weights are not touched (gradients are taken for the plans only), and
+        plans are kept inside the bounds after every step.
+        """
+        device = self._goal.device
+        lim = torch.from_numpy(bound.astype(np.float32)).to(device)
+        x = torch.from_numpy(starts.astype(np.float32)).to(device).requires_grad_(True)
+        opt = torch.optim.Adam([x], lr=self.config.refine_lr)
+        for k in range(self.config.refine_steps + 1):
+            with torch.enable_grad():
+                costs, frames = self._costs(state, x)
+                i = int(torch.argmin(costs))
+                if float(costs[i].detach()) < best["cost"]:
+                    best.update(cost=float(costs[i].detach()), frames=frames[i].detach().clone(),
+                                plan=x[i].detach().cpu().numpy().astype(float))
+                if k == self.config.refine_steps:
+                    break
+                (grad,) = torch.autograd.grad(costs.sum(), x)
+            opt.zero_grad()
+            x.grad = grad
+            opt.step()
+            with torch.no_grad():
+                x.copy_(torch.maximum(torch.minimum(x, lim), -lim))
 
     def _shift_fraction(self, mean: np.ndarray) -> np.ndarray:
         """The mean as it would look one step later, at block resolution.

@@ -360,7 +360,6 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
             added if it is taken).
         seed: seeds the rig's reset and CEM (default: fresh entropy, recorded in the run).
     """
-    import dataclasses
 
     from tactile_studio.control.mpc import MPCConfig, TactileMPC
     from tactile_studio.model.checkpoint import load_predictor
@@ -372,8 +371,8 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
     goal = _load_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
     base = MPCConfig()
-    cem = dataclasses.replace(base.cem, samples=int(cem_samples), iterations=int(cem_iters),
-                              elites=min(base.cem.elites, max(2, int(cem_samples) // 2)))
+    config = base.overridden(cem={"samples": int(cem_samples), "iterations": int(cem_iters),
+                                  "elites": min(base.cem.elites, max(2, int(cem_samples) // 2))})
     model_name = spec if isinstance(spec, str) else Path(spec).name
 
     def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
@@ -382,7 +381,7 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
             predictor = load_predictor(spec, task=rig.task)
             if cancel.is_set():
                 return {"run": None, "cancelled": True}
-            controller = TactileMPC(predictor, dataclasses.replace(base, cem=cem), rng=np.random.default_rng([seed, 2]),
+            controller = TactileMPC(predictor, config, rng=np.random.default_rng([seed, 2]),
                                     task=rig.task)
             result = _run_toward_goal(rig, controller, goal, steps=steps, run_dir=run_dir, seed=seed, label="MPC",
                                       progress=progress, cancel=cancel, cost_title="plan cost per step")
