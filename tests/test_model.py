@@ -11,7 +11,7 @@ from tactile_studio.data.collect import CollectConfig, collect
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.model.checkpoint import BUNDLED, bundled_model_path, load_predictor, save_checkpoint
 from tactile_studio.model.predictor import CONFIGS, TactilePredictor, config_for
-from tactile_studio.model.train import TrainConfig, train
+from tactile_studio.model.train import TrainConfig, learning_rate, train
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def ball_data(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("name", ["tiny", "fast", "paper"])
+@pytest.mark.parametrize("name", ["tiny", "fast", "fast48", "paper"])
 def test_every_config_builds_and_predicts_batched(name):
     model = TactilePredictor(config_for(name, context=2)).eval()
     context = torch.rand(3, 2, 3, 48, 64)
@@ -56,6 +56,27 @@ def test_a_few_training_steps_lower_the_loss(ball_data, tmp_path):
     more = train(ball_data, tmp_path / "b", TrainConfig(config="tiny", steps=120, val_every=40, batch_size=8, lr=3e-3))
     assert more.history[-1][2] < 0.9 * first.history[-1][2]  # held-out loss
     assert more.history[-1][1] < 0.9 * first.history[-1][1]  # training loss
+
+
+def test_the_lr_is_constant_then_anneals_over_the_last_steps():
+    cfg = TrainConfig(steps=100, lr=1e-3, lr_decay_steps=40, lr_final_fraction=0.05)
+    lrs = [learning_rate(step, cfg) for step in range(100)]
+    assert lrs[:60] == [1e-3] * 60
+    assert all(a >= b for a, b in zip(lrs[59:], lrs[60:], strict=False)) and lrs[60] < 1e-3
+    assert lrs[-1] == pytest.approx(5e-5)
+    assert [learning_rate(s, TrainConfig(steps=100)) for s in (0, 99)] == [1e-3, 1e-3]
+    with pytest.raises(ConfigError, match="lr_decay_steps"):
+        TrainConfig(steps=10, lr_decay_steps=11)
+
+
+def test_resuming_with_an_annealed_lr_fine_tunes_a_finished_model(ball_data, tmp_path):
+    out = tmp_path / "m"
+    train(ball_data, out, TrainConfig(config="tiny", steps=20, val_every=10, batch_size=4))
+    cfg = TrainConfig(config="tiny", steps=30, val_every=10, batch_size=4, lr_decay_steps=10)
+    resumed = train(ball_data, out, cfg, resume=True)
+    assert resumed.step == 30
+    state = torch.load(out / "model.pt", weights_only=False)["training"]
+    assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(learning_rate(29, cfg))
 
 
 def test_save_resume_and_load_round_trip(ball_data, tmp_path):
@@ -129,3 +150,11 @@ def test_ddp_with_two_cpu_processes_runs_a_few_steps(ball_data, tmp_path):
     model = load_predictor(out)
     assert model.task == "ball"
     assert (out / "strip.png").exists()
+
+
+def test_the_train_command_offers_every_shipped_config():
+    from tactile_studio.cli import build_parser
+
+    for name in CONFIGS:
+        args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--config", name])
+        assert args.config == name

@@ -35,9 +35,10 @@ import torch
 
 from tactile_studio.bench.goals import GoalConfig, make_goal
 from tactile_studio.bench.plots import threshold_plot, write_png
+from tactile_studio.control import REFINE_STEPS
 from tactile_studio.control.centroid import CentroidConfig, CentroidController
 from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, write_run
-from tactile_studio.control.mpc import REFINE_STEPS, MPCConfig, TactileMPC
+from tactile_studio.control.mpc import MPCConfig, TactileMPC
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig import SIM_TASKS, open_rig

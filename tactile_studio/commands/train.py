@@ -15,10 +15,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "resumable), OUT/strip.png (held-out film strip) and OUT/eval.json.")
     p.add_argument("--data", type=Path, required=True, help="dataset directory")
     p.add_argument("--out", type=Path, required=True, help="model directory, e.g. recordings/models/ball")
-    p.add_argument("--config", choices=("fast", "paper", "tiny"), default="fast")
+    p.add_argument("--config", choices=("fast", "fast48", "paper", "tiny"), default="fast",
+                   help="fast (default; predicts at 24x32), fast48 (the same at 48x64), paper (the SAVP), tiny (tests)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-decay-steps", type=int, default=0,
+                   help="anneal the lr (cosine, to 1/20) over the last this-many steps (default 0: constant); "
+                   "with --resume and a larger --steps it fine-tunes a finished model")
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--seed", type=int, default=0)
@@ -33,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from tactile_studio.model.train import TrainConfig, _distributed, train
 
     cfg = TrainConfig(config=args.config, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                      val_every=args.val_every, seed=args.seed, device=args.device)
+                      lr_decay_steps=args.lr_decay_steps, val_every=args.val_every, seed=args.seed, device=args.device)
     rank, _ = _distributed()
     cancel = threading.Event()
     bar = tqdm(total=cfg.steps, unit="step", dynamic_ncols=True, file=sys.stdout, disable=rank != 0)

@@ -21,6 +21,12 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+# Adam steps of tactile MPC's gradient refinement when it is on (the bench's ``mpc_gd``, the
+# studio's Run MPC): on 10 held-out ball goals the median final L2 went 0.23 mm (CEM alone)
+# -> 0.09 (20 steps) -> 0.10 (40 steps) (docs/control.md). Here, not in ``mpc``, so that the
+# studio can show it without importing torch.
+REFINE_STEPS = 20
+
 
 @dataclass(frozen=True)
 class Observation:

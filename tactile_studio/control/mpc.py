@@ -39,9 +39,6 @@ from tactile_studio.rig.images import to_model_image
 
 TASK_HORIZON = {"ball": 15, "stick": 15, "die": 18}  # H of the authors' configs (x action_repeat 3)
 TASK_SAMPLES = {"ball": 400, "stick": 200, "die": 200}  # the authors' configs; the paper text says 100
-# Adam steps of the gradient refinement when it is on: on 10 held-out ball goals the median
-# final L2 went 0.23 mm (CEM alone) -> 0.09 (20 steps) -> 0.10 (40 steps) (docs/control.md).
-REFINE_STEPS = 20
 
 
 def default_threads(cpu_count: int | None = None) -> int:
@@ -85,7 +82,7 @@ class MPCConfig:
     # Gradient refinement after CEM (CEM-GD, Bharadhwaj et al. 2020; not in the paper): the
     # predictor is differentiable, so the best CEM sequences are polished by Adam on the same
     # cost before the first action is taken. 0 steps: the paper's planner.
-    refine_steps: int = 0  # REFINE_STEPS is the tuned value
+    refine_steps: int = 0  # control.REFINE_STEPS is the tuned value
     refine_lr: float = 0.05  # Adam step in normalised action units (0.1 was worse on the ball)
     refine_top: int = 4  # how many of the best CEM samples are refined (one batch)
 

@@ -39,6 +39,8 @@ class TrainConfig:
     steps: int = 3000
     batch_size: int = 32
     lr: float = 1e-3
+    lr_decay_steps: int = 0  # the last this-many steps anneal the lr (cosine) to lr_final_fraction * lr; 0: constant
+    lr_final_fraction: float = 0.05
     weight_decay: float = 0.0
     val_every: int = 250  # validation and checkpoint interval, steps
     val_batches: int = 8
@@ -56,6 +58,11 @@ class TrainConfig:
                 raise ConfigError(f"TrainConfig.{name} must be a positive integer, got {v!r}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ConfigError(f"TrainConfig.lr must be a positive number, got {self.lr!r}")
+        if not isinstance(self.lr_decay_steps, int) or not 0 <= self.lr_decay_steps <= self.steps:
+            raise ConfigError(f"TrainConfig.lr_decay_steps must be an integer from 0 to steps ({self.steps}), "
+                              f"got {self.lr_decay_steps!r}")
+        if not 0 < self.lr_final_fraction <= 1:
+            raise ConfigError(f"TrainConfig.lr_final_fraction must be in (0, 1], got {self.lr_final_fraction!r}")
         config_for(self.config)  # raises for an unknown name
 
 
@@ -85,6 +92,19 @@ def _distributed() -> tuple[int, int]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
     return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def learning_rate(step: int, cfg: TrainConfig) -> float:
+    """The lr of optimizer step ``step`` (0-based): constant, then a cosine over the last ``lr_decay_steps``.
+
+    A function of the step alone, so a resumed run (even one given more ``steps``) follows it.
+    """
+    start = cfg.steps - cfg.lr_decay_steps
+    if cfg.lr_decay_steps == 0 or step < start:
+        return cfg.lr
+    t = min(1.0, (step - start + 1) / cfg.lr_decay_steps)
+    low = cfg.lr * cfg.lr_final_fraction
+    return low + (cfg.lr - low) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
 def teacher_probability(step: int, steps: int, until: float) -> float:
@@ -199,6 +219,8 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, cfg)
         optimizer.step()
         step += 1
         running.append(float(loss.detach()))

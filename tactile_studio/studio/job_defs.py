@@ -340,7 +340,7 @@ def _load_goal(rig, goal_path: Path) -> np.ndarray:
 
 
 def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: int, cem_iters: int,
-                 run_dir: Path, seed: int | None = None) -> Job:
+                 run_dir: Path, refine_steps: int = 0, seed: int | None = None) -> Job:
     """Tactile MPC toward the goal image at ``goal_path`` on the studio's own rig.
 
     The job holds the hardware lock (``uses_hardware``), so jogs are refused while it runs.
@@ -356,6 +356,7 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
             directory holding ``model.pt``, or a checkpoint path.
         steps: control steps.
         cem_samples: CEM samples per iteration; cem_iters: CEM iterations.
+        refine_steps: Adam steps of gradient refinement after CEM (0: the paper's planner).
         run_dir: the run directory to create (``recordings/runs/mpc-<time>``; a suffix is
             added if it is taken).
         seed: seeds the rig's reset and CEM (default: fresh entropy, recorded in the run).
@@ -365,13 +366,15 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
     from tactile_studio.model.checkpoint import load_predictor
 
     _check_rig(rig)
-    if steps < 1 or cem_samples < 2 or cem_iters < 1:
-        raise ConfigError(f"steps, CEM samples and iterations must be >= 1, 2, 1; got {steps}, {cem_samples}, {cem_iters}")
+    if steps < 1 or cem_samples < 2 or cem_iters < 1 or refine_steps < 0:
+        raise ConfigError(f"steps, CEM samples, iterations and refinement steps must be >= 1, 2, 1, 0; "
+                          f"got {steps}, {cem_samples}, {cem_iters}, {refine_steps}")
     spec = resolve_mpc_model(model, rig.task)
     goal = _load_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
     base = MPCConfig()
-    config = base.overridden(cem={"samples": int(cem_samples), "iterations": int(cem_iters),
+    config = base.overridden(refine_steps=int(refine_steps),
+                             cem={"samples": int(cem_samples), "iterations": int(cem_iters),
                                   "elites": min(base.cem.elites, max(2, int(cem_samples) // 2))})
     model_name = spec if isinstance(spec, str) else Path(spec).name
 
@@ -387,7 +390,8 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
                                       progress=progress, cancel=cancel, cost_title="plan cost per step")
         return {**result, "model": str(spec)}
 
-    return Job(name=f"MPC {steps} steps ({model_name}, CEM {cem_samples}x{cem_iters})", run=run,
+    refined = f" + {refine_steps} gradient steps" if refine_steps else ""
+    return Job(name=f"MPC {steps} steps ({model_name}, CEM {cem_samples}x{cem_iters}{refined})", run=run,
                uses_hardware=True, kind="mpc")
 
 

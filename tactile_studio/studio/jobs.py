@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from tactile_studio.control import REFINE_STEPS
 from tactile_studio.errors import TactileStudioError
 from tactile_studio.rig import SIM_SPECS
 from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
@@ -223,6 +224,9 @@ class JobsPanel:
             state.on("models", lambda _: self._refresh_models())
             self.cem_samples = gui.add_number("CEM samples", 200, min=8, step=1)
             self.cem_iters = gui.add_number("CEM iterations", 3, min=1, step=1)
+            self.refine_steps = gui.add_number("Refine steps", REFINE_STEPS, min=0, step=1,
+                                               hint="Adam steps polishing CEM's best plans through the model "
+                                                    "(not in the paper; 0: the paper's planner)")
             self.mpc_button = gui.add_button("Run MPC", icon="target")
             self.mpc_button.on_click(lambda _: self._start(self._mpc_job))
             self.centroid_button = gui.add_button("Centroid baseline", icon="focus-centered")
@@ -283,7 +287,7 @@ class JobsPanel:
         model = None if choice == self._defs.BUNDLED else self.state.models_dir / choice
         return self._defs.make_mpc_job(self.state.rig, self._goal_path(), model, steps=int(self.mpc_steps.value),
                                        cem_samples=int(self.cem_samples.value), cem_iters=int(self.cem_iters.value),
-                                       run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
+                                       refine_steps=int(self.refine_steps.value), run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
 
     def _centroid_job(self):
         return self._defs.make_centroid_job(self.state.rig, self._goal_path(), steps=int(self.mpc_steps.value),
