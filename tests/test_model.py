@@ -21,7 +21,7 @@ def ball_data(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("name", ["tiny", "fast", "fast48", "paper"])
+@pytest.mark.parametrize("name", ["tiny", "fast", "paper"])
 def test_every_config_builds_and_predicts_batched(name):
     model = TactilePredictor(config_for(name, context=2)).eval()
     context = torch.rand(3, 2, 3, 48, 64)

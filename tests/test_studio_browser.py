@@ -204,11 +204,12 @@ def _set_number(page, label: str, value) -> None:
     box.press("Enter")
 
 
-def _start_mpc(page, steps: int, samples: int = 20, iterations: int = 1) -> None:
+def _start_mpc(page, steps: int, samples: int = 20, iterations: int = 1, refine: int = 2) -> None:
     page.get_by_role("tab", name="Jobs").click()
     _set_number(page, "Control steps", steps)
     _set_number(page, "CEM samples", samples)
     _set_number(page, "CEM iterations", iterations)
+    _set_number(page, "Refine steps", refine)
     page.get_by_role("button", name="Run MPC").click()
 
 
@@ -225,7 +226,8 @@ def test_run_mpc_shows_a_film_strip_and_the_run_in_review(studio, page):
     runs = list_runs(studio.state.runs_dir)
     assert len(runs) == 1 and runs[0].name.startswith("mpc-")
     record = read_run(runs[0])
-    assert record.steps == 3 and record.controller == "mpc" and "predictions" in record.arrays
+    # gradient refinement is on (the panel's "Refine steps"), so the controller is mpc_gd
+    assert record.steps == 3 and record.controller == "mpc_gd" and "predictions" in record.arrays
     page.get_by_role("tab", name="Review").click()
     page.get_by_label("Recording").click()
     page.get_by_role("option", name=f"run: {runs[0].name}").click()

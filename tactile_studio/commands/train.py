@@ -15,8 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "resumable), OUT/strip.png (held-out film strip) and OUT/eval.json.")
     p.add_argument("--data", type=Path, required=True, help="dataset directory")
     p.add_argument("--out", type=Path, required=True, help="model directory, e.g. recordings/models/ball")
-    p.add_argument("--config", choices=("fast", "fast48", "paper", "tiny"), default="fast",
-                   help="fast (default; predicts at 24x32), fast48 (the same at 48x64), paper (the SAVP), tiny (tests)")
+    p.add_argument("--config", choices=("fast", "paper", "tiny"), default="fast",
+                   help="fast (default; predicts at 24x32), paper (the SAVP, for a GPU), tiny (tests)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)

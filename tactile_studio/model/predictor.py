@@ -70,9 +70,6 @@ class PredictorConfig:
 
 CONFIGS = {
     "fast": PredictorConfig(),
-    # The fast design predicting (and planning) at the paper's 48x64: 4x the pixels, fine
-    # detail such as the die's numerals survives; the flow bound is the same in mm.
-    "fast48": PredictorConfig(name="fast48", model_size=(48, 64), max_flow_px=12.0),
     "paper": PredictorConfig(name="paper", core="convlstm", model_size=(48, 64), channels=(32, 64, 128), kernel=5),
     # For tests: the fast design at a size that trains in seconds.
     "tiny": PredictorConfig(name="tiny", channels=(4, 8, 8), hidden=32, action_embed=8),
