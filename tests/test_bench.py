@@ -41,10 +41,10 @@ def test_ball_results_match_the_schema(tmp_path):
     results = run_task(BenchConfig(task="ball", seed=3, **TINY), predictor, tmp_path, model_name="fake-shift")
     on_disk = json.loads((tmp_path / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(results))
-    check_schema(on_disk, "ball", 2, ("mpc", "mpc_gd", "centroid", "centroid_p"))
+    check_schema(on_disk, "ball", 2, ("mpc", "mpc_plus", "centroid", "centroid_p"))
     assert on_disk["model"] == "fake-shift" and on_disk["replan_s"]["median"] > 0
     assert on_disk["replan_s"] == on_disk["replan_s_by_controller"]["mpc"]
-    assert on_disk["replan_s_by_controller"]["mpc_gd"]["count"] == on_disk["replan_s"]["count"]
+    assert on_disk["replan_s_by_controller"]["mpc_plus"]["count"] == on_disk["replan_s"]["count"]
     assert on_disk["config"]["centroid"]["mode"] == "fixed" and on_disk["config"]["centroid_p"]["mode"] == "proportional"
     assert on_disk["config"]["torch_threads"] >= 1
     for name in ("table1.md", "fig_l2.png", "fig_mse.png"):
@@ -52,8 +52,8 @@ def test_ball_results_match_the_schema(tmp_path):
     assert cv2.imread(str(tmp_path / "fig_l2.png")).shape == (420, 640, 3)
     table = (tmp_path / "table1.md").read_text()
     assert "tactile MPC" in table and "centroid baseline (paper: fixed step)" in table
-    assert "proportional centroid (not in the paper)" in table and "gradient refinement" in table
-    assert read_run(tmp_path / on_disk["controllers"]["mpc_gd"]["episodes"][0]["run"]).controller == "mpc_gd"
+    assert "proportional centroid (not in the paper)" in table and "refinement, effort penalty, offset correction" in table
+    assert read_run(tmp_path / on_disk["controllers"]["mpc_plus"]["episodes"][0]["run"]).controller == "mpc_plus"
     run = read_run(tmp_path / on_disk["controllers"]["mpc"]["episodes"][1]["run"])
     assert run.goal_truth["centroid_mm"] is not None and run.steps == 3
     # both controllers saw the same goal
@@ -153,4 +153,28 @@ def test_front_ends_start_from_the_tuned_mpc_config():
     args = build_parser().parse_args(["bench", "--out", "x", "--samples", "40", "--refine-steps", "5"])
     cfg = _config(args)
     assert cfg.mpc.cem.samples == 40 and cfg.mpc.cem.init_std == MPCConfig().cem.init_std
-    assert cfg.refine_steps == 5
+    assert cfg.plus["refine_steps"] == 5
+
+
+def test_mpc_plus_row_is_the_tuned_planner_and_mpc_the_papers():
+    from tactile_studio.bench.table1 import make_controller
+    from tactile_studio.cli import build_parser
+    from tactile_studio.commands.bench import _config
+    from tactile_studio.control import MPC_PAPER, MPC_PLUS
+
+    def fields(ctrl):
+        return {k: getattr(ctrl.config, k) for k in MPC_PLUS}
+
+    # even from an MPCConfig that has them on, the "mpc" row is the paper's planner
+    cfg = BenchConfig(mpc=MPCConfig(**MPC_PLUS))
+    plus = make_controller("mpc_plus", cfg, ShiftPredictor(), np.random.default_rng(0))
+    plain = make_controller("mpc", cfg, ShiftPredictor(), np.random.default_rng(0))
+    assert (fields(plus), plus.name) == (MPC_PLUS, "mpc_plus")
+    assert (fields(plain), plain.name) == (MPC_PAPER, "mpc")
+    args = build_parser().parse_args(["bench", "--out", "x", "--action-penalty", "0.002", "--no-offset-correction"])
+    assert _config(args).plus == {**MPC_PLUS, "action_penalty": 0.002, "offset_correction": False}
+    args = build_parser().parse_args(["bench", "--out", "x", "--action-penalty", "-1"])
+    with pytest.raises(ConfigError, match="action_penalty"):
+        _config(args)
+    with pytest.raises(ConfigError, match="plus may set"):
+        BenchConfig(plus={"horizon": 3})

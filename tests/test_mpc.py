@@ -60,6 +60,9 @@ def test_weights_and_config_checks():
         MPCConfig(refine_steps=-1)
     with pytest.raises(ConfigError, match="refine_lr"):
         MPCConfig(refine_lr=0)
+    for bad in (-1e-3, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="action_penalty"):
+            MPCConfig(action_penalty=bad)
     tuned = MPCConfig()
     assert tuned.overridden(cem={"samples": None}, warm_start=None) == tuned
     changed = tuned.overridden(cem={"samples": 17}, refine_steps=3)
@@ -81,7 +84,7 @@ def test_gradient_refinement_improves_on_a_weak_cem_plan():
         mpc.reset(frame(44))
         steps[refine] = (mpc, mpc.act(Observation(frame=frame(32), step=0)))
     (plain, cem_only), (refined_mpc, refined) = steps[0], steps[30]
-    assert (plain.name, refined_mpc.name) == ("mpc", "mpc_gd")
+    assert (plain.name, refined_mpc.name) == ("mpc", "mpc_plus")  # refinement is not in the paper
     assert refined.info["cem_cost"] == pytest.approx(cem_only.cost)  # the same CEM draw
     assert refined.cost < 0.8 * cem_only.cost
     assert np.all(np.abs(refined.plan_mm) <= refined_mpc.bounds_mm + 1e-5)
@@ -90,6 +93,52 @@ def test_gradient_refinement_improves_on_a_weak_cem_plan():
                                            torch.from_numpy(refined.plan_mm[None].astype(np.float32)))
     expect = (replay[0].clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
     assert np.abs(expect.astype(int) - refined.predicted.astype(int)).max() <= 1
+
+
+def test_effort_penalty_keeps_mpc_still_at_the_goal():
+    """Where the pixel cost is flat (here: no contact in the goal or the frame, so every plan
+    predicts the same image), CEM's plan without the penalty is whatever it drew; the effort
+    penalty makes it prefer small moves, and the returned cost includes it."""
+    blank = np.full((48, 64, 3), 90, np.uint8)
+    plans = {}
+    for penalty in (0.0, 1e-2):
+        mpc = TactileMPC(ShiftPredictor(), MPCConfig(action_penalty=penalty, zero_first_action=False),
+                         rng=np.random.default_rng(3))
+        mpc.reset(blank)
+        step = mpc.act(Observation(frame=blank, step=0))
+        plans[penalty] = step.plan_mm
+        with torch.no_grad():
+            state = mpc.predictor.encode_context(*mpc.context())
+            normalised = torch.from_numpy((step.plan_mm[::3] / mpc.std_mm)[None].astype(np.float32))
+            cost, _ = mpc._costs(state, normalised)
+        assert float(cost[0]) == pytest.approx(step.cost, rel=1e-4)
+    effort = {k: float(np.sum((v / ShiftPredictor().action_std_mm) ** 2)) for k, v in plans.items()}
+    assert effort[1e-2] < 0.5 * effort[0.0]
+    assert np.abs(plans[1e-2][0]).max() < np.abs(plans[0.0][0]).max()
+
+
+class BiasedShiftPredictor(ShiftPredictor):
+    """A model with a static error: it predicts as if the sensor had already moved 1 mm further in +x."""
+
+    def rollout(self, state, actions):
+        bias = torch.zeros_like(actions)
+        bias[:, 0, 0] = 1.0
+        return super().rollout(state, actions + bias)
+
+
+def test_offset_correction_stops_mpc_planning_away_a_static_model_error():
+    """At the goal, a biased model makes the paper's cost plan a ~1 mm move that undoes the
+    model's own error; with the offset correction the plan stays near zero."""
+    travel = {}
+    for correct in (False, True):
+        travel[correct] = []
+        for seed in range(3):
+            mpc = TactileMPC(BiasedShiftPredictor(), MPCConfig(offset_correction=correct, action_penalty=1e-3,
+                                                               zero_first_action=False), rng=np.random.default_rng(seed))
+            mpc.reset(frame(32))
+            travel[correct].append(mpc.act(Observation(frame=frame(32), step=0)).plan_mm[:, 0].sum())
+    assert max(travel[False]) < -0.8  # the uncorrected plan moves -x to cancel the model's +1 mm
+    assert max(abs(t) for t in travel[True]) < 0.5
 
 
 def test_refinement_leaves_the_model_weights_alone():

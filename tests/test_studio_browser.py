@@ -226,8 +226,8 @@ def test_run_mpc_shows_a_film_strip_and_the_run_in_review(studio, page):
     runs = list_runs(studio.state.runs_dir)
     assert len(runs) == 1 and runs[0].name.startswith("mpc-")
     record = read_run(runs[0])
-    # gradient refinement is on (the panel's "Refine steps"), so the controller is mpc_gd
-    assert record.steps == 3 and record.controller == "mpc_gd" and "predictions" in record.arrays
+    # gradient refinement is on (the panel's "Refine steps"), so the controller is mpc_plus
+    assert record.steps == 3 and record.controller == "mpc_plus" and "predictions" in record.arrays
     page.get_by_role("tab", name="Review").click()
     page.get_by_label("Recording").click()
     page.get_by_role("option", name=f"run: {runs[0].name}").click()

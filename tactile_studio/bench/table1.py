@@ -35,7 +35,7 @@ import torch
 
 from tactile_studio.bench.goals import GoalConfig, make_goal
 from tactile_studio.bench.plots import threshold_plot, write_png
-from tactile_studio.control import REFINE_STEPS
+from tactile_studio.control import MPC_PAPER, MPC_PLUS
 from tactile_studio.control.centroid import CentroidConfig, CentroidController
 from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, write_run
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
@@ -43,11 +43,11 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig import SIM_TASKS, open_rig
 
-CONTROLLERS = ("mpc", "mpc_gd", "centroid", "centroid_p")
-MPC_CONTROLLERS = ("mpc", "mpc_gd")
+CONTROLLERS = ("mpc", "mpc_plus", "centroid", "centroid_p")
+MPC_CONTROLLERS = ("mpc", "mpc_plus")
 PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centroid": 8.86},
          "die": {"mpc": 0.866, "centroid": 0.466}}  # Table 1: median L2 mm (ball, stick), success (die)
-LABELS = {"mpc": "tactile MPC", "mpc_gd": "tactile MPC + gradient refinement (not in the paper)",
+LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
           "centroid": "centroid baseline (paper: fixed step)",
           "centroid_p": "proportional centroid (not in the paper)"}
 
@@ -61,8 +61,8 @@ class BenchConfig:
     seed: int = 0
     controllers: tuple[str, ...] = CONTROLLERS
     run: RunConfig = field(default_factory=RunConfig)
-    mpc: MPCConfig = field(default_factory=MPCConfig)  # "mpc" runs it without refinement
-    refine_steps: int = REFINE_STEPS  # "mpc_gd": cfg.mpc with this many refinement steps
+    mpc: MPCConfig = field(default_factory=MPCConfig)  # "mpc" runs it with control.MPC_PAPER's fields
+    plus: dict = field(default_factory=lambda: dict(MPC_PLUS))  # "mpc_plus": cfg.mpc with these fields
     centroid_step_mm: float | None = None  # centroid: signed step (sign * step_mm); None: centroid.TASK_STEPS
     centroid_gain_mm_per_px: float | None = None  # centroid_p: gain; None: the tuned centroid.TASK_GAINS
     goals: GoalConfig = field(default_factory=GoalConfig)
@@ -80,6 +80,9 @@ class BenchConfig:
                                                       and self.centroid_step_mm != 0):
             raise ConfigError(f"BenchConfig.centroid_step_mm must be a non-zero signed length, "
                               f"got {self.centroid_step_mm!r}")
+        if set(self.plus) - set(MPC_PLUS):
+            raise ConfigError(f"BenchConfig.plus may set {', '.join(MPC_PLUS)}, got {sorted(self.plus)}")
+        replace(self.mpc, **self.plus)  # MPCConfig checks the values
 
 
 Progress = Callable[[str, int, str, RunRecord], None]  # (task, episode, controller, record)
@@ -98,8 +101,8 @@ def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Gener
     if name in MPC_CONTROLLERS:
         if predictor is None:
             raise ConfigError(f"the {name} controller needs a predictor (--model)")
-        refine = cfg.refine_steps if name == "mpc_gd" else 0
-        return TactileMPC(predictor, replace(cfg.mpc, refine_steps=refine), rng=rng, task=cfg.task)
+        fields = cfg.plus if name == "mpc_plus" else MPC_PAPER
+        return TactileMPC(predictor, replace(cfg.mpc, **fields), rng=rng, task=cfg.task)
     return CentroidController(centroid_config(name, cfg))
 
 
@@ -162,7 +165,7 @@ def _replan_summary(seconds: list[float]) -> dict:
 
 def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, list[float]],
               model_name: str) -> dict:
-    """The results dictionary; ``replan_s`` is the paper planner's ("mpc", else "mpc_gd")."""
+    """The results dictionary; ``replan_s`` is the paper planner's ("mpc", else "mpc_plus")."""
     controllers = {}
     for name, eps in per.items():
         success = [e["success"] for e in eps]
@@ -177,7 +180,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
             "episodes": eps,
         }
     by_controller = {name: _replan_summary(v) for name, v in replan.items()}
-    main = by_controller.get("mpc") or by_controller.get("mpc_gd") or _replan_summary([])
+    main = by_controller.get("mpc") or by_controller.get("mpc_plus") or _replan_summary([])
     return {
         "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "model": model_name,
         "controllers": controllers,
@@ -185,7 +188,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
         "replan_s_by_controller": by_controller,
         "date": _dt.date.today().isoformat(),
         "paper": PAPER[cfg.task],
-        "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "mpc_gd_refine_steps": cfg.refine_steps,
+        "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "mpc_plus": dict(cfg.plus),
                    "horizon": cfg.mpc.horizon_for(cfg.task),
                    "centroid": _centroid_summary("centroid", cfg), "centroid_p": _centroid_summary("centroid_p", cfg),
                    "torch_threads": torch.get_num_threads(),

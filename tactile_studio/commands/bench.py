@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="reproduce Table 1: tactile MPC vs the centroid baseline on the simulated rig",
         description="For each episode, make a goal as a user would (press, random in-contact moves, "
         "capture), reset to another random start, and run every controller on it: tactile MPC, "
-        "tactile MPC with gradient refinement (not in the paper), the paper's fixed-step centroid "
+        "tactile MPC with gradient refinement, an effort penalty and offset correction (mpc_plus, not in the paper), the paper's fixed-step centroid "
         "baseline and (not in the paper) the proportional centroid controller; write results.json, table1.md, fig_l2.png, fig_mse.png and every run "
         "under runs/.",
     )
@@ -27,15 +27,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="output directory (must not exist yet)")
     p.add_argument("--model", default=None, help="predictor name or checkpoint (default: the task's bundled model)")
-    p.add_argument("--controllers", default="mpc,mpc_gd,centroid,centroid_p",
-                   help="comma-separated subset of: mpc (the paper's CEM planner), mpc_gd (the same plus gradient "
-                   "refinement of CEM's best plans, not in the paper), centroid (the paper's fixed-step baseline), "
+    p.add_argument("--controllers", default="mpc,mpc_plus,centroid,centroid_p",
+                   help="comma-separated subset of: mpc (the paper's CEM planner), mpc_plus (the same plus gradient "
+                   "refinement of CEM's best plans, a control-effort penalty and offset correction, not in the paper), centroid (the paper's fixed-step baseline), "
                    "centroid_p (proportional, not in the paper) (default all four)")
     p.add_argument("--steps", type=int, default=20, help="control steps per episode (default 20)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100, paper text)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
     p.add_argument("--refine-steps", type=int, default=None,
-                   help="the mpc_gd controller's Adam steps polishing CEM's best plans through the model (default 20)")
+                   help="the mpc_plus controller's Adam steps polishing CEM's best plans through the model (default 20)")
+    p.add_argument("--action-penalty", type=float, default=None,
+                   help="the mpc_plus controller's control-effort penalty on squared normalised actions (default 1e-3)")
+    p.add_argument("--no-offset-correction", action="store_true",
+                   help="the mpc_plus controller without its output-disturbance (offset) correction")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
     p.add_argument("--threads", type=int, default=None,
@@ -50,19 +54,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _config(args: argparse.Namespace):
     from tactile_studio.bench.table1 import BenchConfig
+    from tactile_studio.control import MPC_PLUS
     from tactile_studio.control.episode import RunConfig
     from tactile_studio.control.mpc import MPCConfig
 
     mpc = MPCConfig().overridden(
         warm_start=args.warm_start or None,
         cem={"samples": args.samples, "iterations": args.iterations, "noise_beta": args.noise_beta})
-    if args.refine_steps is not None and args.refine_steps < 1:
-        raise ConfigError(f"--refine-steps must be at least 1 (the mpc controller is the one without), "
-                          f"got {args.refine_steps}")
-    refine = {} if args.refine_steps is None else {"refine_steps": args.refine_steps}
+    plus = dict(MPC_PLUS)
+    if args.refine_steps is not None:
+        plus["refine_steps"] = args.refine_steps
+    if args.action_penalty is not None:
+        plus["action_penalty"] = args.action_penalty
+    if args.no_offset_correction:
+        plus["offset_correction"] = False
     controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     return BenchConfig(task="ball", episodes=args.episodes, seed=args.seed, controllers=controllers,
-                       run=RunConfig(steps=args.steps), mpc=mpc, **refine)
+                       run=RunConfig(steps=args.steps), mpc=mpc, plus=plus)
 
 
 def run(args: argparse.Namespace) -> int:

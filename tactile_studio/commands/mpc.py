@@ -22,15 +22,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=("mpc", "centroid", "centroid_p"), default="mpc",
-                   help="mpc (default), centroid (the paper's fixed-step baseline) or centroid_p "
-                   "(proportional centroid controller, not in the paper)")
+    p.add_argument("--controller", choices=("mpc", "mpc_plus", "centroid", "centroid_p"), default="mpc",
+                   help="mpc (default; the paper's planner), mpc_plus (with gradient refinement, an effort penalty "
+                   "and offset correction, not in the paper), centroid (the paper's fixed-step baseline) or "
+                   "centroid_p (proportional centroid controller, not in the paper)")
     p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100)")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
     p.add_argument("--refine-steps", type=int, default=None,
                    help="polish CEM's best plans by this many Adam steps through the model (not in the paper; "
-                   "default 0: the paper's CEM alone; 20 is the tuned value)")
+                   "default: 0 for mpc, 20 for mpc_plus)")
+    p.add_argument("--action-penalty", type=float, default=None,
+                   help="control-effort penalty on the plan's squared normalised actions (not in the paper; "
+                   "default: 0 for mpc, 1e-3 for mpc_plus)")
     p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
@@ -45,6 +49,7 @@ def build_controller(args: argparse.Namespace, task: str | None):
 
     import numpy as np
 
+    from tactile_studio.control import MPC_PLUS
     from tactile_studio.control.centroid import CentroidConfig, CentroidController
     from tactile_studio.control.mpc import MPCConfig, TactileMPC
 
@@ -54,8 +59,9 @@ def build_controller(args: argparse.Namespace, task: str | None):
     from tactile_studio.bench.table1 import load_model
 
     predictor = load_model(args.model or task or "ball")
-    config = MPCConfig().overridden(
-        warm_start=args.warm_start or None, refine_steps=args.refine_steps,
+    base = MPCConfig(**MPC_PLUS) if args.controller == "mpc_plus" else MPCConfig()
+    config = base.overridden(
+        warm_start=args.warm_start or None, refine_steps=args.refine_steps, action_penalty=args.action_penalty,
         cem={"samples": args.samples, "iterations": args.iterations})
     return TactileMPC(predictor, config,
                       rng=np.random.default_rng([args.seed, 2]), task=task)

@@ -8,7 +8,8 @@ Each step (paper, Sec. III; the authors' configs):
    6 x 3 for the die), by rolling the predictor out over all H steps;
 3. cost = sum over the H predicted frames of the pixel MSE to the goal image at the
    predictor's ``model_size``, the last frame weighted ``last_frame_weight`` (10, as in the
-   authors' code);
+   authors' code), plus ``action_penalty`` times the plan's squared normalised actions (0,
+   the paper's cost, unless set);
 4. return the first action of the lowest-cost sequence, that sequence, its predicted frames,
    its cost and the replanning time.
 
@@ -82,9 +83,18 @@ class MPCConfig:
     # Gradient refinement after CEM (CEM-GD, Bharadhwaj et al. 2020; not in the paper): the
     # predictor is differentiable, so the best CEM sequences are polished by Adam on the same
     # cost before the first action is taken. 0 steps: the paper's planner.
-    refine_steps: int = 0  # control.REFINE_STEPS is the tuned value
+    refine_steps: int = 0  # control.MPC_PLUS has the tuned value
     refine_lr: float = 0.05  # Adam step in normalised action units (0.1 was worse on the ball)
     refine_top: int = 4  # how many of the best CEM samples are refined (one batch)
+    # Control-effort penalty (not in the paper): cost += action_penalty * the sum of the squared
+    # planned actions (normalised units). Near the goal the pixel cost is flat to within the
+    # model's precision, so without it the first action is almost free and MPC jitters by
+    # 0.1-0.2 mm around the goal. 0: the paper's cost; control.MPC_PLUS has the tuned value.
+    action_penalty: float = 0.0
+    # Output-disturbance correction (offset-free MPC; not in the paper): before the cost, add
+    # (the frame now - the model's prediction of it after a zero action) to every predicted
+    # frame, so that a static error of the model (blur, a sub-pixel offset) is not planned away.
+    offset_correction: bool = False
 
     def __post_init__(self) -> None:
         if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
@@ -105,6 +115,8 @@ class MPCConfig:
                                   f" integer, got {v!r}")
         if not (isinstance(self.refine_lr, (int, float)) and self.refine_lr > 0):
             raise ConfigError(f"MPCConfig.refine_lr must be a positive number, got {self.refine_lr!r}")
+        if not (isinstance(self.action_penalty, (int, float)) and 0 <= self.action_penalty < float("inf")):
+            raise ConfigError(f"MPCConfig.action_penalty must be a finite number >= 0, got {self.action_penalty!r}")
 
     def overridden(self, *, cem: dict | None = None, **fields) -> MPCConfig:
         """This config with some fields and CEM settings changed; ``None`` values are ignored.
@@ -144,7 +156,8 @@ class TactileMPC:
                  task: str | None = None):
         self.predictor = predictor
         self.config = config or MPCConfig()
-        self.name = "mpc_gd" if self.config.refine_steps else "mpc"  # the controller's name in runs
+        paper = (self.config.refine_steps, self.config.action_penalty, self.config.offset_correction) == (0, 0, False)
+        self.name = "mpc" if paper else "mpc_plus"  # the controller's name in runs
         self.task = task if task is not None else getattr(predictor, "task", None)
         self.horizon = self.config.horizon_for(self.task)  # H
         if self.horizon % self.config.action_repeat:
@@ -163,6 +176,7 @@ class TactileMPC:
         self._frames: list[np.ndarray] = []  # each (3, 48, 64) float32 in [0, 1]
         self._actions: list[np.ndarray] = []  # executed actions between the frames, (3,) mm
         self._prev_mean: np.ndarray | None = None  # (blocks, 3) normalised
+        self._offset: torch.Tensor | None = None  # (3, h, w): offset_correction's frame offset
 
     # ------------------------------------------------------------------ state
     def reset(self, goal: np.ndarray, background: np.ndarray | None = None) -> None:
@@ -172,7 +186,7 @@ class TactileMPC:
             raise ConfigError(f"the goal must be an RGB uint8 image (H, W, 3), got {goal.dtype} {goal.shape}")
         with torch.no_grad():
             self._goal = self.predictor.to_model_images(goal[None]).float()  # (1, 3, h, w)
-        self._frames, self._actions, self._prev_mean = [], [], None
+        self._frames, self._actions, self._prev_mean, self._offset = [], [], None, None
 
     def _observe(self, obs: Observation) -> None:
         frame = to_model_image(np.asarray(obs.frame), MODEL_SIZE).astype(np.float32) / 255.0
@@ -220,6 +234,7 @@ class TactileMPC:
             ctx, past = self.context()
             device = self._goal.device
             state = self.predictor.encode_context(ctx.to(device), past.to(device))
+            self._offset = self._frame_offset(state, obs) if self.config.offset_correction else None
 
             def cost_fn(normalised: np.ndarray) -> np.ndarray:
                 costs, frames = self._costs(state, torch.from_numpy(normalised.astype(np.float32)).to(device))
@@ -247,21 +262,36 @@ class TactileMPC:
                            info={"cem_costs": result.iteration_costs, "cem_cost": cem_cost,
                                  "evaluations": result.evaluations})
 
+    def _frame_offset(self, state, obs: Observation) -> torch.Tensor:
+        """(3, h, w): the frame now minus the model's prediction of the next frame after a zero
+        action (a still sensor sees a still image): the model's static error here."""
+        device = self._goal.device
+        now = self.predictor.to_model_images(np.asarray(obs.frame)[None]).float().to(device)[0]
+        still = self.predictor.rollout(state, torch.zeros(1, 1, 3, device=device))[0, 0]
+        return now - still
+
     def _costs(self, state: dict, normalised: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, blocks, 3) normalised plans -> their costs (N,) and predicted frames (N, H, 3, h, w).
 
+        The frames are the model's own; with ``offset_correction`` the cost sees them plus the
+        frame offset.
+
         Differentiable in ``normalised`` when called with gradients enabled.
         """
-        mm = normalised * torch.from_numpy(self.std_mm.astype(np.float32)).to(normalised.device)
         if not self.config.plan_z:
-            mm = mm * torch.tensor([1.0, 1.0, 0.0], device=mm.device)
+            normalised = normalised * torch.tensor([1.0, 1.0, 0.0], device=normalised.device)
+        mm = normalised * torch.from_numpy(self.std_mm.astype(np.float32)).to(normalised.device)
         steps = torch.repeat_interleave(mm, self.config.action_repeat, dim=1)  # (N, H, 3)
         batch = self.config.batch_size
         chunks = [steps] if batch is None else torch.split(steps, batch)
         frames = torch.cat([self.predictor.rollout(state, chunk) for chunk in chunks])  # (N, H, 3, h, w)
-        mse = ((frames - self._goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
+        seen = frames if self._offset is None else frames + self._offset
+        mse = ((seen - self._goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
         weights = torch.from_numpy(self.weights.astype(np.float32)).to(mse.device)
-        return (mse * weights).sum(dim=1), frames
+        cost = (mse * weights).sum(dim=1)
+        if self.config.action_penalty:
+            cost = cost + self.config.action_penalty * (normalised ** 2).sum(dim=(1, 2))
+        return cost, frames
 
     def _refine(self, state: dict, starts: np.ndarray, bound: np.ndarray, best: dict) -> None:
         """Polish ``starts`` (K, blocks, 3) by Adam on the cost through the predictor; update ``best``.

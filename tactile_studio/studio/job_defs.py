@@ -340,7 +340,8 @@ def _load_goal(rig, goal_path: Path) -> np.ndarray:
 
 
 def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: int, cem_iters: int,
-                 run_dir: Path, refine_steps: int = 0, seed: int | None = None) -> Job:
+                 run_dir: Path, refine_steps: int = 0, action_penalty: float = 0.0,
+                 offset_correction: bool = False, seed: int | None = None) -> Job:
     """Tactile MPC toward the goal image at ``goal_path`` on the studio's own rig.
 
     The job holds the hardware lock (``uses_hardware``), so jogs are refused while it runs.
@@ -357,6 +358,10 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
         steps: control steps.
         cem_samples: CEM samples per iteration; cem_iters: CEM iterations.
         refine_steps: Adam steps of gradient refinement after CEM (0: the paper's planner).
+        action_penalty: control-effort penalty on the plan's squared normalised actions (0: the
+            paper's pixel cost alone).
+        offset_correction: add the model's static error on the frame now to its predictions
+            before the cost (False: the paper's cost).
         run_dir: the run directory to create (``recordings/runs/mpc-<time>``; a suffix is
             added if it is taken).
         seed: seeds the rig's reset and CEM (default: fresh entropy, recorded in the run).
@@ -373,7 +378,8 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
     goal = _load_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
     base = MPCConfig()
-    config = base.overridden(refine_steps=int(refine_steps),
+    config = base.overridden(refine_steps=int(refine_steps), action_penalty=float(action_penalty),
+                             offset_correction=bool(offset_correction),
                              cem={"samples": int(cem_samples), "iterations": int(cem_iters),
                                   "elites": min(base.cem.elites, max(2, int(cem_samples) // 2))})
     model_name = spec if isinstance(spec, str) else Path(spec).name
@@ -390,7 +396,9 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
                                       progress=progress, cancel=cancel, cost_title="plan cost per step")
         return {**result, "model": str(spec)}
 
-    refined = f" + {refine_steps} gradient steps" if refine_steps else ""
+    refined = (f" + {refine_steps} gradient steps" if refine_steps else "") + \
+        (f", effort penalty {action_penalty:g}" if action_penalty else "") + \
+        (", offset correction" if offset_correction else "")
     return Job(name=f"MPC {steps} steps ({model_name}, CEM {cem_samples}x{cem_iters}{refined})", run=run,
                uses_hardware=True, kind="mpc")
 

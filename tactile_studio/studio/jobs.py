@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from tactile_studio.control import REFINE_STEPS
+from tactile_studio.control import ACTION_PENALTY, OFFSET_CORRECTION, REFINE_STEPS
 from tactile_studio.errors import TactileStudioError
 from tactile_studio.rig import SIM_SPECS
 from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
@@ -227,6 +227,13 @@ class JobsPanel:
             self.refine_steps = gui.add_number("Refine steps", REFINE_STEPS, min=0, step=1,
                                                hint="Adam steps polishing CEM's best plans through the model "
                                                     "(not in the paper; 0: the paper's planner)")
+            self.action_penalty = gui.add_number("Effort penalty", ACTION_PENALTY, min=0.0, step=1e-4,
+                                                 hint="cost per squared planned action (normalised units) that "
+                                                      "keeps MPC still near the goal (not in the paper; 0: the "
+                                                      "paper's pixel cost alone)")
+            self.offset_correction = gui.add_checkbox("Offset correction", OFFSET_CORRECTION,
+                                                      hint="add the model's static error on the frame now to its "
+                                                           "predictions before the cost (not in the paper)")
             self.mpc_button = gui.add_button("Run MPC", icon="target")
             self.mpc_button.on_click(lambda _: self._start(self._mpc_job))
             self.centroid_button = gui.add_button("Centroid baseline", icon="focus-centered")
@@ -287,7 +294,10 @@ class JobsPanel:
         model = None if choice == self._defs.BUNDLED else self.state.models_dir / choice
         return self._defs.make_mpc_job(self.state.rig, self._goal_path(), model, steps=int(self.mpc_steps.value),
                                        cem_samples=int(self.cem_samples.value), cem_iters=int(self.cem_iters.value),
-                                       refine_steps=int(self.refine_steps.value), run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
+                                       refine_steps=int(self.refine_steps.value),
+                                       action_penalty=float(self.action_penalty.value),
+                                       offset_correction=bool(self.offset_correction.value),
+                                       run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
 
     def _centroid_job(self):
         return self._defs.make_centroid_job(self.state.rig, self._goal_path(), steps=int(self.mpc_steps.value),
