@@ -60,14 +60,20 @@ def threshold_plot(series: dict[str, list[float | None]], *, title: str, xlabel:
         cv2.putText(img, label, (left - 10 - 8 * len(label), py(t) + 4), FONT, 0.4, black, 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (w - right, h - bottom), black, 1)
     thresholds = np.linspace(0.0, hi_x, 400)
-    for k, (name, vals) in enumerate(series.items()):
-        colour = COLOURS[k % len(COLOURS)]
+    for k, vals in enumerate(series.values()):
         counts = count_below(vals, thresholds)
         pts = np.array([[px(x), py(c)] for x, c in zip(thresholds, counts, strict=True)], np.int32)
-        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
-        y = top + 18 + 18 * k
-        cv2.line(img, (left + 12, y - 4), (left + 40, y - 4), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, name, (left + 46, y), FONT, 0.45, black, 1, cv2.LINE_AA)
+        cv2.polylines(img, [pts], False, COLOURS[k % len(COLOURS)], 2, cv2.LINE_AA)
+    # the legend, boxed in the lower right (the curves rise on the left and run along the top)
+    widths = [cv2.getTextSize(name, FONT, 0.45, 1)[0][0] for name in series]
+    box_w, box_h = 46 + max(widths, default=0) + 10, 18 * len(series) + 8
+    x0, y0 = w - right - box_w - 10, h - bottom - box_h - 10
+    cv2.rectangle(img, (x0, y0), (x0 + box_w, y0 + box_h), (255, 255, 255), -1)
+    cv2.rectangle(img, (x0, y0), (x0 + box_w, y0 + box_h), (160, 160, 160), 1)
+    for k, name in enumerate(series):
+        y = y0 + 18 + 18 * k
+        cv2.line(img, (x0 + 8, y - 4), (x0 + 36, y - 4), COLOURS[k % len(COLOURS)], 2, cv2.LINE_AA)
+        cv2.putText(img, name, (x0 + 46, y), FONT, 0.45, black, 1, cv2.LINE_AA)
     cv2.putText(img, title, (left, top - 14), FONT, 0.55, black, 1, cv2.LINE_AA)
     cv2.putText(img, xlabel, (left + (w - left - right) // 2 - 4 * len(xlabel), h - 18), FONT, 0.45, black, 1,
                 cv2.LINE_AA)

@@ -50,6 +50,8 @@ PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centro
 LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
           "centroid": "centroid baseline (paper: fixed step)",
           "centroid_p": "proportional centroid (not in the paper)"}
+PLOT_LABELS = {"mpc": "tactile MPC (paper's planner)", "mpc_plus": "tactile MPC+ (not in the paper)",
+               "centroid": "centroid baseline (paper)", "centroid_p": "proportional centroid (not in the paper)"}
 
 
 @dataclass(frozen=True)
@@ -262,8 +264,8 @@ def write_outputs(out: Path, all_results: list[dict]) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(folder / "results.json", lambda f, r=r: f.write(json.dumps(r, indent=2).encode()))
         ctrl = r["controllers"]
-        l2 = {LABELS[n]: [e["l2_mm"] for e in c["episodes"]] for n, c in ctrl.items()}
-        mse = {LABELS[n]: [e["mse"] for e in c["episodes"]] for n, c in ctrl.items()}
+        l2 = {PLOT_LABELS[n]: [e["l2_mm"] for e in c["episodes"]] for n, c in ctrl.items()}
+        mse = {PLOT_LABELS[n]: [e["mse"] for e in c["episodes"]] for n, c in ctrl.items()}
         write_png(folder / "fig_l2.png", threshold_plot(l2, title=f"{r['task']}: final centroid distance to the goal",
                                                         xlabel="distance threshold [mm]"))
         write_png(folder / "fig_mse.png", threshold_plot(mse, title=f"{r['task']}: final image MSE to the goal",
