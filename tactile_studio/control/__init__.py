@@ -23,9 +23,10 @@ import numpy as np
 
 # "mpc_plus": the paper's planner with three additions that are not in the paper, as the
 # bench's ``mpc_plus`` row and the studio's Run MPC defaults use them (``MPCConfig`` fields;
-# measured on held-out goals, docs/control.md). Here, not in ``mpc``, so that the studio can
+# the refinement measured on the benchmark's first 10 ball goals, the other two on 10 held-out
+# goals per task; docs/control.md). Here, not in ``mpc``, so that the studio can
 # show them without importing torch.
-REFINE_STEPS = 20  # Adam steps polishing CEM's best plans (ball: 0.23 mm CEM alone -> 0.09)
+REFINE_STEPS = 20  # Adam steps polishing CEM's best plans (ball: 0.23 mm with CEM alone -> 0.09)
 ACTION_PENALTY = 1e-3  # control-effort penalty (ball, 10 held-out goals: 0.104 mm at 0 -> 0.058)
 OFFSET_CORRECTION = True  # output-disturbance correction (ball 0.058 -> 0.051, stick 0.45 -> 0.26)
 MPC_PLUS = {"refine_steps": REFINE_STEPS, "action_penalty": ACTION_PENALTY, "offset_correction": OFFSET_CORRECTION}

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tactile_studio.control import ControlStep, Observation
+from tactile_studio.control import MPC_PAPER, ControlStep, Observation
 from tactile_studio.control.cem import CEM, CEMConfig, shift_plan
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
@@ -156,7 +156,7 @@ class TactileMPC:
                  task: str | None = None):
         self.predictor = predictor
         self.config = config or MPCConfig()
-        paper = (self.config.refine_steps, self.config.action_penalty, self.config.offset_correction) == (0, 0, False)
+        paper = all(getattr(self.config, k) == v for k, v in MPC_PAPER.items())
         self.name = "mpc" if paper else "mpc_plus"  # the controller's name in runs
         self.task = task if task is not None else getattr(predictor, "task", None)
         self.horizon = self.config.horizon_for(self.task)  # H
