@@ -5,7 +5,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tactile_studio"
 
-# package -> the sibling packages it may import (errors.py is a leaf anyone may import)
+# package -> the sibling packages it may import (errors.py, fileio.py and imageio.py are leaves anyone may import)
 ALLOWED = {
     "rig": set(),
     "data": {"rig"},
@@ -15,6 +15,9 @@ ALLOWED = {
     "studio": {"bench", "control", "model", "data", "rig"},
     "commands": {"studio", "bench", "control", "model", "data", "rig"},
 }
+
+
+LEAVES = ("errors", "fileio", "imageio")
 
 
 def imported_packages(path: Path) -> set[str]:
@@ -39,10 +42,16 @@ def test_imports_point_one_way():
         if not folder.exists():
             continue
         for path in folder.rglob("*.py"):
-            for target in imported_packages(path) - allowed - {package, "errors", "fileio", "__init__"}:
+            for target in imported_packages(path) - allowed - {package, *LEAVES, "__init__"}:
                 if target in ALLOWED:
                     bad.append(f"{path.relative_to(PACKAGE)} imports tactile_studio.{target}")
     assert not bad, "\n".join(bad)
+
+
+def test_the_leaves_import_only_leaves():
+    for name in LEAVES:
+        found = imported_packages(PACKAGE / f"{name}.py") - {name}
+        assert found <= set(LEAVES), f"{name}.py is a leaf: it imports tactile_studio.{sorted(found)}"
 
 
 def test_the_networks_import_torch_and_nothing_else_of_ours():

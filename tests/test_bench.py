@@ -178,3 +178,14 @@ def test_mpc_plus_row_is_the_tuned_planner_and_mpc_the_papers():
         _config(args)
     with pytest.raises(ConfigError, match="plus may set"):
         BenchConfig(plus={"horizon": 3})
+
+
+def test_bench_refuses_a_model_of_another_task(tmp_path, capsys):
+    from tactile_studio.bench.table1 import load_model
+
+    assert load_model("ball", task="ball").task == "ball"
+    with pytest.raises(ConfigError, match="die"):
+        load_model("die", task="ball")
+    assert main(["bench", "--task", "ball", "--model", "die", "--episodes", "1", "--out", str(tmp_path / "b")]) != 0
+    assert "trained on the 'die' task" in capsys.readouterr().err
+    assert not (tmp_path / "b" / "results.json").exists()

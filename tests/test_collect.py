@@ -12,7 +12,7 @@ import pytest
 
 from tactile_studio.data.collect import CollectConfig, collect
 from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_episode
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
 
 
 def arrays_of(root):
@@ -39,7 +39,12 @@ def test_protocol_on_each_task(tmp_path, task, steps):
         ep = store.read(i)
         assert ep.images.shape == (steps + 1, 48, 64, 3)
         # Each random action is held for action_repeat steps (unless the travel box clipped it).
-        assert np.all(np.abs(ep.actions[:, :2]) <= 6.0 + 1e-5) and np.all(np.abs(ep.actions[:, 2]) <= 0.5 + 1e-5)
+        assert np.all(np.abs(ep.actions[:, :2]) <= 6.0 + 1e-5)
+        # z keeps to the +-0.5 mm bound, except where the guard lifted off a die tipping into
+        # the gel (and the depth band then brought the sensor back): never more than the gel's travel.
+        z_bound = 3.0 if task == "die" else 0.5
+        assert np.all(np.abs(ep.actions[:, 2]) <= z_bound + 1e-5)
+        assert np.all(ep.optional["force"] <= cfg.max_force_n + 1e-5)
         assert np.allclose(np.diff(ep.positions, axis=0), ep.actions, atol=0.05)
         # Every saved image is from a contact state where the protocol says so, and the
         # simulator's ground truth agrees with the protocol's contact flag.
@@ -114,3 +119,82 @@ def test_kill_9_mid_run_leaves_a_dataset_that_loads_and_resumes(tmp_path, worker
     assert not list((out / "episodes").glob(".*.tmp"))
     collect("sim:ball", tmp_path / "clean", CollectConfig(episodes=n, seed=5))
     assert_same_datasets(arrays_of(out), arrays_of(tmp_path / "clean"))
+
+
+def _damage_images(path):
+    """Flip one byte in the middle of the compressed images: the zip still opens."""
+    import zipfile
+
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("images.npy")
+    name_len = int.from_bytes(raw[info.header_offset + 26:info.header_offset + 28], "little")
+    extra_len = int.from_bytes(raw[info.header_offset + 28:info.header_offset + 30], "little")
+    raw[info.header_offset + 30 + name_len + extra_len + info.compress_size // 2] ^= 0xFF
+    path.write_bytes(bytes(raw))
+
+
+def test_resume_recollects_corrupt_episodes_and_keeps_the_manifest(tmp_path):
+    import json
+
+    out = tmp_path / "d"
+    collect("sim:ball", out, CollectConfig(episodes=4, seed=2))
+    meta = json.loads((out / "meta.json").read_text())
+    meta["extra"] = {"operator": "kim", "gel": "batch 7"}
+    meta["calibration"] = {"gain": 2.5}  # a key of some newer version
+    (out / "meta.json").write_text(json.dumps(meta))
+    truncated = out / "episodes" / "ep_000001.npz"
+    truncated.write_bytes(truncated.read_bytes()[:5000])
+    with np.load(out / "episodes" / "ep_000002.npz") as data:
+        arrays = dict(data)
+    arrays["actions"][4] = np.nan
+    np.savez_compressed(out / "episodes" / "ep_000002.npz", **arrays)
+    _damage_images(out / "episodes" / "ep_000003.npz")
+
+    seen = []
+    final = collect("sim:ball", out, CollectConfig(episodes=5, seed=2), resume=True, progress=seen.append)
+    assert final.done == 5 and final.written_now == 3  # ep 1 and 2 again, ep 4 new
+    assert len(final.replaced) == 2 and seen[0].replaced == final.replaced
+    assert "ep_000001.npz: unreadable or truncated" in final.replaced[0]
+    assert "ep_000002.npz: actions[4] is" in final.replaced[1] and "corrupt/ep_000002.npz" in final.replaced[1]
+    assert sorted(p.name for p in (out / "corrupt").iterdir()) == ["ep_000001.npz", "ep_000002.npz"]
+    kept = json.loads((out / "meta.json").read_text())
+    assert kept["extra"] == meta["extra"] and kept["calibration"] == meta["calibration"] and kept["episodes"] == 5
+    # The quick check does not decompress images; --verify does, and repairs the last one.
+    with pytest.raises(RecordingError, match="ep_000003.npz"):
+        read_episode(out / "episodes" / "ep_000003.npz")
+    final = collect("sim:ball", out, CollectConfig(episodes=5, seed=2), resume=True, verify=True)
+    assert final.written_now == 1 and "ep_000003.npz" in final.replaced[0]
+    # Now every file is valid and the dataset is the one a clean run makes.
+    collect("sim:ball", tmp_path / "clean", CollectConfig(episodes=5, seed=2))
+    assert_same_datasets(arrays_of(out), arrays_of(tmp_path / "clean"))
+    assert json.loads((out / "meta.json").read_text())["extra"] == meta["extra"]
+
+
+def test_resume_refuses_when_no_file_fits_the_manifest(tmp_path):
+    import json
+
+    out = tmp_path / "d"
+    collect("sim:ball", out, CollectConfig(episodes=2, seed=0))
+    meta = json.loads((out / "meta.json").read_text())
+    meta["num_actions"] = 16
+    (out / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(RecordingError, match="none of its 2 episode files fits its meta.json .*15 actions, the "
+                                             "manifest says 16.*nothing was moved"):
+        collect("sim:ball", out, CollectConfig(episodes=3, num_actions=16, seed=0), resume=True)
+    assert episode_indices(out) == [0, 1] and not (out / "corrupt").exists()
+
+
+def test_the_collect_command_takes_verify_only_with_resume(tmp_path, capsys):
+    from tactile_studio.cli import main
+
+    assert main(["collect", "--episodes", "1", "--out", str(tmp_path / "d"), "--verify"]) == 2
+    assert "--verify checks an existing dataset: use it with --resume" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_collect_settings_that_no_manifest_may_hold_are_refused():
+    with pytest.raises(ConfigError, match="num_actions must be an integer from 1 to 10000, got 1000000000"):
+        CollectConfig(num_actions=10**9)
+    with pytest.raises(ConfigError, match="action_xy_mm must be at most 1000 mm"):
+        CollectConfig(action_xy_mm=3e38)

@@ -184,13 +184,25 @@ def test_client_limits_refuse_before_anything_is_sent(device, stage, move):
 
 
 def test_machine_soft_limit_error_15(device):
-    wide = Limits((-300.0, 0.0), (-300.0, 0.0), (-50.0, 0.0))  # wider than the machine's $130=200
-    with GrblStage(config(device.port, limits=wide)) as st:
+    shifted = Limits((-250.0, -50.0), (-200.0, 0.0), (-50.0, 0.0))  # $130=200 wide, but off the machine's [-200, 0]
+    with GrblStage(config(device.port, limits=shifted)) as st:
         with pytest.raises(StageLimitError, match="error:15"):
             st.move_to(-250.0, 0.0, 0.0)
         assert st.state == "idle"
         np.testing.assert_allclose(st.position_mm, [0, 0, 0])
     assert device.jogs_started == 0
+
+
+def test_limits_wider_than_the_machine_travel_are_refused_at_connect(device):
+    wide = Limits((-300.0, 0.0), (-200.0, 0.0), (-50.0, 0.0))  # x wider than the machine's $130=200
+    with pytest.raises(ConfigError, match=r"x_mm \[-300, 0\] spans 300 mm.*\$130=200 mm"):
+        GrblStage(config(device.port, limits=wide))
+    assert jogs(device) == []
+    with FakeGrbl(device.link_path + "2", settings={132: 20.0}) as small:  # a short z axis
+        with pytest.raises(ConfigError, match=r"z_mm .* spans 50 mm.*\$132=20 mm"):
+            GrblStage(config(small.port, limits=Limits((-200.0, 0.0), (-200.0, 0.0), (-50.0, 0.0))))
+        with GrblStage(config(small.port, limits=Limits((-200.0, 0.0), (-200.0, 0.0), (-20.0, 0.0)))) as st:
+            assert st.limits.z_mm == (-20.0, 0.0)  # exactly the travel is fine
 
 
 # ---------------------------------------------------------------------- stop, alarms, unlock, home

@@ -75,7 +75,7 @@ def test_resuming_with_an_annealed_lr_fine_tunes_a_finished_model(ball_data, tmp
     cfg = TrainConfig(config="tiny", steps=30, val_every=10, batch_size=4, lr_decay_steps=10)
     resumed = train(ball_data, out, cfg, resume=True)
     assert resumed.step == 30
-    state = torch.load(out / "model.pt", weights_only=False)["training"]
+    state = torch.load(out / "model.pt", weights_only=True)["training"]  # plain data: no code to unpickle
     assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(learning_rate(29, cfg))
 
 

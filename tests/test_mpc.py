@@ -184,3 +184,19 @@ def test_the_real_predictor_class_plugs_in():
         step = mpc.act(Observation(frame=frame(32), step=0))
     assert step.plan_mm.shape == (15, 3) and step.predicted.shape == (15, *net.model_size, 3)
     assert np.all(np.abs(step.action_mm) <= net.action_bounds_mm + 1e-6)
+
+
+def test_the_mpc_command_refuses_a_model_of_another_task(tmp_path, capsys):
+    import cv2
+
+    from tactile_studio.cli import main
+
+    goal = tmp_path / "goal.png"
+    cv2.imwrite(str(goal), np.full((48, 64, 3), 90, np.uint8))
+    argv = ["mpc", "--rig", "sim:ball", "--goal", str(goal), "--steps", "1", "--samples", "20", "--iterations", "1"]
+    assert main([*argv, "--model", "die", "--out", str(tmp_path / "die")]) == 2
+    err = capsys.readouterr().err
+    assert "die.pt was trained on the 'die' task, not 'ball'" in err and "bundled model 'ball'" in err
+    assert not (tmp_path / "die").exists()
+    assert main([*argv, "--model", "ball", "--out", str(tmp_path / "ball")]) == 0  # the rig's own task runs
+    assert (tmp_path / "ball").is_dir()

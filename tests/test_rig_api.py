@@ -8,6 +8,7 @@ import pytest
 import tactile_studio.rig as rig_api
 from tactile_studio.errors import ConfigError, RigSpecError, StageAlarmError, StageLimitError
 from tactile_studio.rig import SIM_SPECS, Limits, Stage, TactileSensor, open_rig
+from tactile_studio.rig.contact import guarded_stage
 
 
 def test_public_names_are_importable():
@@ -60,6 +61,35 @@ def test_non_finite_moves_are_refused(ball_rig, bad):
     with pytest.raises(StageLimitError, match="finite"):
         ball_rig.stage.move_to(bad, 0.0, 10.0)
     assert np.allclose(ball_rig.stage.position_mm, before)
+
+
+@pytest.mark.parametrize("bad, shown", [(("1", 0, 0), "x is '1' (str)"), ((0, True, 0), "y is True (bool)"),
+                                        ((0, 0, np.bool_(False)), "z is np.False_ (bool)"),
+                                        ((None, 0, 0), "x is None (NoneType)")])
+def test_strings_and_bools_are_not_move_distances(ball_rig, bad, shown):
+    before = ball_rig.stage.position_mm.copy()
+    guarded = guarded_stage(ball_rig)
+    for move in (ball_rig.stage.move_by, guarded.move_by, ball_rig.stage.move_to, guarded.move_to):
+        with pytest.raises(StageLimitError, match="three numbers") as info:
+            move(*bad)
+        assert shown in str(info.value) and "int or float, not bool or str" in str(info.value)
+    assert np.allclose(ball_rig.stage.position_mm, before)
+
+
+@pytest.mark.parametrize("bad, shown", [("1.0", "got the string '1.0'"), ((1.0, 2.0), "got 2 values"),
+                                        (np.array([1, 0, 0], dtype=bool), "array of bool"), (5.0, "got 5.0 (float)")])
+def test_a_move_must_be_three_numbers(bad, shown):
+    box = Limits(x_mm=(-10, 10), y_mm=(-10, 10), z_mm=(-10, 10))
+    with pytest.raises(StageLimitError, match="three numbers") as info:
+        box.target_for((0, 0, 0), bad)
+    assert shown in str(info.value)
+
+
+def test_numpy_numbers_are_move_distances(ball_rig):
+    here = ball_rig.stage.position_mm
+    ball_rig.stage.move_by(np.float32(1.0), np.int64(-1), 0.5)
+    ball_rig.stage.move_to(*np.array([here[0], here[1], here[2] + 1.0], dtype=np.float32))
+    assert np.allclose(ball_rig.stage.position_mm, here + [0, 0, 1.0], atol=0.02)
 
 
 def test_moves_land_where_commanded(ball_rig):

@@ -147,7 +147,41 @@ def test_both_parts_sim_use_the_sim_rig_with_a_force_guard(tmp_path, fake_sim):
         assert rig is fake_sim[0] and isinstance(rig.stage, GuardedStage)
         with pytest.raises(ContactLimitError, match="force"):
             rig.stage.move_by(0.0, 0.0, -3.0)
-        assert -0.6 <= rig.stage.position_mm[2] <= -0.5 + 1e-9
+        stage = rig.stage.stage
+        assert -0.6 <= min(m[2] for m in stage.moves) <= -0.5 + 1e-9  # 1 N at 0.5 mm: one 0.1 mm sub-step at most
+        assert rig.force_n() is None and rig.ground_truth().force_n < 0.75  # then backed off under the limit
+
+
+def test_guard_keys_for_the_force_sub_steps(tmp_path, fake_sim):
+    path = write(tmp_path, 'task = "ball"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n'
+                           '[guard]\nmax_force_n = 6.0\ngel_stiffness_n_per_mm = 3.0\nforce_step_fraction = 0.1\n'
+                           'release_fraction = 0.5\n')
+    guard = load_rig_config(path).guard
+    assert guard.substep_mm == pytest.approx(0.1 * 6.0 / 3.0) and guard.release_force_n == pytest.approx(3.0)
+    with pytest.raises(ConfigError, match="force_step_fraction"):
+        load_rig_config(write(tmp_path, 'task = "ball"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n'
+                                        '[guard]\nforce_step_fraction = 2.0\n'))
+
+
+def test_a_negative_camera_index_is_refused_before_opening(tmp_path, device):
+    path = write(tmp_path, f'[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
+                           '[sensor]\nkind = "camera"\ndevice = -1\n')
+    with pytest.raises(ConfigError, match=r"sensor.device = -1 is not a camera: an index is 0 or more") as info:
+        open_rig(path)
+    assert path in str(info.value) and "/dev/video0" in str(info.value)
+    assert device.lines == []  # refused while validating: nothing was opened
+    with pytest.raises(ConfigError, match="CameraConfig.device = -2"):
+        CameraConfig(device=-2)
+
+
+def test_a_rig_file_that_is_not_utf8_is_a_config_error(tmp_path):
+    path = tmp_path / "rig.toml"
+    path.write_bytes('# Kalibrierung f\u00fcr den Tisch\n[stage]\nkind = "sim"\n'.encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"not UTF-8 text \(byte 0xfc on line 1\)") as info:
+        load_rig_config(path)
+    assert str(path) in str(info.value)
+    with pytest.raises(ConfigError, match="UTF-8"):
+        open_rig(str(path))
 
 
 def test_real_sim_rig_follower_when_available(tmp_path, device):

@@ -68,6 +68,19 @@ def test_a_failed_write_leaves_nothing(tmp_path, mpc_record, monkeypatch):
         read_run(tmp_path / "r2")
 
 
+@pytest.mark.parametrize("damage, message", [
+    (lambda d: (d / "run.json").write_text("[]"), "expected an object"),
+    (lambda d: (d / "run.json").write_text('{"controller": 3, "rig": "sim:ball"}'), "'controller' is 3"),
+    (lambda d: (d / "run.json").write_text('{"steps": 3}'), "names no controller"),
+    (lambda d: (d / "arrays.npz").write_bytes((d / "arrays.npz").read_bytes()[:200]), "unreadable run"),
+])
+def test_a_damaged_run_is_a_clear_error(tmp_path, mpc_record, damage, message):
+    run_dir = write_run(tmp_path / "r3", mpc_record)
+    damage(run_dir)
+    with pytest.raises(RecordingError, match=message):
+        read_run(run_dir)
+
+
 def test_centroid_run_has_no_predictions():
     with open_rig("sim:ball", seed=0) as rig:
         rig.press(0.6)

@@ -182,3 +182,29 @@ def test_the_tasks_pixel_grid_and_the_optics_grid_agree():
     grid = pixel_grid(optics.config)
     x_mm, y_mm = optics.pixel_grid_mm()
     assert np.allclose(grid.x_mm, x_mm[0], atol=1e-5) and np.allclose(grid.y_mm, y_mm[:, 0], atol=1e-5)
+
+
+@pytest.mark.parametrize("spec", ["sim:ball", "sim:die"])
+def test_the_gel_bottoms_out_at_its_3_mm_travel(spec):
+    with open_rig(spec, seed=0) as rig:
+        rig.press(0.0)
+        world = rig.world
+        assert world.config.gel_travel_mm == 3.0  # the README's travel
+        contact = rig.stage.position_mm
+        # Drive the carriage 4 mm past first contact, below the stage's own travel box (the
+        # world does not check it): the servo then pushes with ~200 N.
+        for extra_mm in (2.5, 3.5, 4.0):
+            world.move(contact - [0.0, 0.0, extra_mm])
+            assert world.gel_compression_mm() <= 3.0 + 0.01  # soft before: 3.4 mm at 3.5, 4.4 at 4.5
+        assert world.gel_compression_mm() >= 2.99  # bottomed out
+        # The load cell sits behind the backing: it reads the whole load, not the spring's 9.9 N.
+        assert rig.force_n() > 50.0 and rig.ground_truth().force_n == pytest.approx(rig.force_n())
+
+
+def test_a_shorter_gel_travel_is_a_hard_stop_too():
+    from tactile_studio.rig.sim.rig import open_sim_rig
+    from tactile_studio.rig.sim.world import PhysicsConfig
+
+    with open_sim_rig("die", seed=0, physics=PhysicsConfig(gel_travel_mm=1.0)) as rig:
+        rig.press(2.0)  # 2 mm past first contact through the stage
+        assert 0.98 <= rig.world.gel_compression_mm() <= 1.05

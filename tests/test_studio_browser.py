@@ -8,11 +8,15 @@ other (jog into contact, capture that as a goal, collect, stop). Screenshots go 
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import http.server
 import json
 import os
 import re
 import shutil
 import socket
+import threading
 import time
 from pathlib import Path
 
@@ -27,8 +31,10 @@ from tactile_studio.data.episodes import EpisodeStore  # noqa: E402
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
+EVIL_HOST = "evil.example"  # a site the user happens to visit; resolved to this machine (DNS rebinding)
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 f"--host-resolver-rules=MAP {EVIL_HOST} 127.0.0.1"]
 WAIT_MS = 30_000
 
 
@@ -108,6 +114,64 @@ def test_page_connects_and_live_image_updates(page):
     # the simulated sensor's noise changes every frame, so a live view changes its src
     playwright_api.expect(image).not_to_have_attribute("src", first, timeout=WAIT_MS)
     image_after(page, "Model image (48x64)").wait_for()
+
+
+def test_share_button_is_hidden(page):
+    # viser's header icons are Tabler SVGs: the settings toggle is drawn, its Share neighbour is not
+    page.locator("svg.tabler-icon-adjustments").first.wait_for()
+    assert page.locator("svg.tabler-icon-share").count() == 0
+
+
+class _QuietFiles(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def _serving(server):
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield server
+    finally:
+        server.shutdown()
+        thread.join(timeout=5)
+
+
+OPEN_SOCKET_JS = """([url, protocols]) => new Promise(done => {
+    const ws = new WebSocket(url, protocols);
+    ws.onopen = () => { ws.close(); done("open"); };
+    ws.onerror = () => done("refused");
+    setTimeout(() => done("timeout"), 15000);
+})"""
+
+
+def test_a_page_from_another_origin_cannot_connect(studio, page, tmp_path):
+    import viser
+    import websockets.sync.server
+
+    (tmp_path / "index.html").write_text("<html><body>an unrelated site</body></html>")
+    files = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_QuietFiles, directory=tmp_path))
+    echo = websockets.sync.server.serve(lambda ws: ws.send("hi"), "127.0.0.1", 0)  # accepts any origin
+    with _serving(files), _serving(echo):
+        other = page.context.new_page()
+        try:
+            other.goto(f"http://{EVIL_HOST}:{files.server_address[1]}/")
+            assert other.evaluate("location.origin").startswith(f"http://{EVIL_HOST}:")
+            refused_before, x0 = studio.origin_hook.refused, studio.state.rig.stage.position_mm[0]
+            protocols = [f"viser-v{viser.__version__}"]
+            # the browser lets this page open sockets to this machine (the check is the studio's, not Chromium's)
+            assert other.evaluate(OPEN_SOCKET_JS, [f"ws://127.0.0.1:{echo.socket.getsockname()[1]}", []]) == "open"
+            assert other.evaluate(OPEN_SOCKET_JS, [f"ws://127.0.0.1:{studio.port}", protocols]) == "refused"
+            assert other.evaluate(OPEN_SOCKET_JS, [f"ws://{EVIL_HOST}:{studio.port}", protocols]) == "refused"
+            assert studio.origin_hook.refused == refused_before + 2
+            assert studio.state.rig.stage.position_mm[0] == x0
+        finally:
+            other.close()
+    # the studio's own page is still connected and live
+    image = image_after(page, "Sensor (native)")
+    src = image.get_attribute("src")
+    playwright_api.expect(image).not_to_have_attribute("src", src, timeout=WAIT_MS)
 
 
 def test_live_view_runs_at_25_fps(studio, page):

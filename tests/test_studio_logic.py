@@ -275,6 +275,38 @@ def test_centroid_job_and_stop_between_steps(pressed_rig, tmp_path):
         state.close()
 
 
+def test_stop_during_mpc_keeps_a_cancelled_run(pressed_rig, tmp_path):
+    """STOP mid-run: every kind of move the run makes (the contact guard's watched moves too) ends quietly."""
+    from tactile_studio.control.episode import read_run
+
+    rig, goal_path = pressed_rig
+    rig.world.config.realtime = True  # as in the studio: moves take real time, so STOP can land in one
+    state = StudioState(rig, tmp_path / "ws")
+    runner = JobRunner(state.hardware)
+    state.cancel_jobs = runner.cancel
+    try:
+        def stop_mid_move():  # as the STOP button does, from another thread, while the stage moves
+            deadline = time.monotonic() + 30
+            while rig.stage.state != "moving" and time.monotonic() < deadline:
+                time.sleep(0.001)
+            state.emergency_stop()
+
+        def stop_at_step_3(status):
+            if status.running and status.progress.get("text", "").startswith("step 3/"):
+                threading.Thread(target=stop_mid_move, daemon=True).start()
+
+        runner.subscribe(stop_at_step_3)
+        runner.submit(job_defs.make_mpc_job(rig, goal_path, None, steps=100, cem_samples=10, cem_iters=1,
+                                            run_dir=tmp_path / "runs" / "m-1", seed=0))
+        status = runner.wait(60)
+        assert status.state == "cancelled" and status.error is None, status.error
+        record = read_run(tmp_path / "runs" / "m-1")
+        assert record.info["cancelled"] and record.steps < 100 and rig.stage.state == "locked"
+    finally:
+        state._rig = None  # the fixture closes the rig
+        state.close()
+
+
 def test_mpc_model_choices(tmp_path):
     assert job_defs.model_choices(tmp_path / "none") == ["bundled"]
     (tmp_path / "trained").mkdir()
@@ -335,6 +367,28 @@ def test_state_motion_stop_and_lend(tmp_path):
             state.emergency_stop()  # STOP while a job has the hardware: the reopened stage comes back locked
         assert state.rig is not None and state.rig.stage.state == "locked"
         assert state.sample(with_truth=True).object_pos_mm is not None
+    finally:
+        state.close()
+
+
+@pytest.mark.parametrize("task", ["ball", "die"])
+def test_manual_jogs_down_stop_at_the_force_limit(tmp_path, task):
+    rig = open_rig(f"sim:{task}")
+    notes = []
+    state = StudioState(rig, tmp_path)
+    state.set_notify_sink(lambda title, body, level: notes.append((title, body, level)))
+    try:
+        forces = []
+        for _ in range(12):  # 12 mm of -Z from the start pose: far past contact and the gel's travel
+            state.post_move_by((0.0, 0.0, -1.0))
+            state._moves.join()
+            forces.append(rig.force_n())
+        assert max(forces) <= 6.0 + 1e-3, forces
+        assert max(forces) > 3.0, "the jogs did press into the object"
+        assert any(title == "Stage" and "contact guard" in body for title, body, _ in notes), notes
+        state.post_move_by((0.0, 0.0, 2.0))  # backing off is never blocked
+        state._moves.join()
+        assert rig.force_n() < max(forces)
     finally:
         state.close()
 
@@ -409,3 +463,261 @@ def test_bare_command_serves_until_ctrl_c(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# -- issue 11: bad workspace files, goal paths, faults, goal images ---------------------------------
+def _png_header_only(width: int, height: int, color_type: int = 2) -> bytes:
+    """A PNG whose IHDR claims ``width`` x ``height`` with a body of a few bytes (decoding would allocate it all)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, color_type, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+
+
+def _write_run_dir(root, *, arrays: bool = True) -> None:
+    root.mkdir(parents=True)
+    (root / "run.json").write_text(json.dumps({"controller": "mpc", "rig": "sim:ball", "metrics": {}, "info": {}}))
+    for name, size in (("goal.png", NATIVE), ("goal_model.png", (48, 64))):
+        cv2.imwrite(str(root / name), frame(size=size))
+    if arrays:
+        np.savez(root / "arrays.npz", frames=np.zeros((3, 48, 64, 3), np.uint8))
+
+
+def _bad_run_json(ws):
+    _write_run_dir(ws / "runs" / "r1")
+    (ws / "runs" / "r1" / "run.json").write_text("[]")
+    return "runs/r1/run.json"
+
+
+def _truncated_arrays(ws):
+    _write_run_dir(ws / "runs" / "r2")
+    data = (ws / "runs" / "r2" / "arrays.npz").read_bytes()
+    (ws / "runs" / "r2" / "arrays.npz").write_bytes(data[: len(data) // 2])
+    return "runs/r2/arrays.npz"
+
+
+def _corrupt_member(ws):
+    """A run that passes the cheap scan (the zip directory is intact) but fails when it is opened."""
+    _write_run_dir(ws / "runs" / "r3")
+    path = ws / "runs" / "r3" / "arrays.npz"
+    data = bytearray(path.read_bytes())
+    data[200:400] = b"\xff" * 200  # inside frames.npy: a CRC error when read
+    path.write_bytes(bytes(data))
+    return "runs/r3"
+
+
+def _eval_json_list(ws):
+    (ws / "models" / "m").mkdir(parents=True)
+    (ws / "models" / "m" / "model.pt").write_bytes(b"")
+    (ws / "models" / "m" / "eval.json").write_text("[1, 2]")
+    return "models/m/eval.json"
+
+
+def _meta_json_list(ws):
+    (ws / "datasets" / "d").mkdir(parents=True)
+    (ws / "datasets" / "d" / "meta.json").write_text("[]")
+    return "datasets/d/meta.json"
+
+
+def _goal_sidecar_list(ws):
+    (ws / "goals").mkdir(parents=True)
+    cv2.imwrite(str(ws / "goals" / "g.png"), frame())
+    (ws / "goals" / "g.json").write_text("[]")
+    return "goals/g.json"
+
+
+@pytest.mark.parametrize("make_bad", [_bad_run_json, _truncated_arrays, _corrupt_member, _eval_json_list,
+                                      _meta_json_list, _goal_sidecar_list])
+def test_studio_starts_with_a_bad_workspace_file_and_names_it(tmp_path, make_bad, caplog):
+    ws = tmp_path / "ws"
+    named = make_bad(ws)
+    with caplog.at_level("WARNING"), Studio(StudioConfig(port=0, workspace=ws)) as studio:
+        review, goals = studio.panels["review"], studio.panels["goals"]
+        shown = review.skipped_md.content + "\n" + goals.summary.content
+        assert named in shown, shown
+        assert "Skipped" in shown
+        assert named in caplog.text  # the terminal says so too
+        assert studio.state.rig is not None  # and the studio works
+    if make_bad is _eval_json_list:  # the model stays listed (its strip may be fine); its report says why
+        from tactile_studio.studio.review import model_view
+
+        assert "eval.json skipped: holds a list" in model_view(ws / "models" / "m")[1]
+
+
+def test_review_lists_only_readable_runs(tmp_path):
+    from tactile_studio.studio.workspace import scan_runs
+
+    _write_run_dir(tmp_path / "runs" / "good")
+    _bad_run_json(tmp_path)
+    _truncated_arrays(tmp_path)
+    _write_run_dir(tmp_path / "runs" / "no-goal")
+    (tmp_path / "runs" / "no-goal" / "goal.png").unlink()
+    skipped = []
+    entries = list_entries(tmp_path / "datasets", tmp_path / "runs", tmp_path / "models", skipped=skipped)
+    assert [e.label for e in entries] == ["run: good"]
+    reasons = {s.describe(tmp_path): s for s in skipped}
+    assert any(k.startswith("runs/r1/run.json: holds a list") for k in reasons), reasons
+    assert any(k.startswith("runs/r2/arrays.npz: truncated") for k in reasons), reasons
+    assert any(k.startswith("runs/no-goal/goal.png: missing") for k in reasons), reasons
+    assert [p.name for p in scan_runs(tmp_path / "runs")[0]] == ["good"]
+
+
+def test_goal_identity_is_its_file_stem_and_delete_stays_in_goals(tmp_path):
+    ws = tmp_path / "ws"
+    store = GoalStore(ws / "goals")
+    store.save(frame(), name="x")
+    sidecar = ws / "goals" / "x.json"
+    sidecar.write_text(json.dumps({**json.loads(sidecar.read_text()), "name": "../victim"}))
+    victims = [ws / "victim.png", ws / "victim.json", ws / "victim_48x64.png"]
+    for v in victims:
+        v.write_bytes(b"not yours")
+    (ws / "goals" / "y.json").write_text(json.dumps({"name": "../victim"}))  # no y.png: not a goal
+    goals, skipped = store.scan()
+    assert [g.name for g in goals] == ["x"]
+    assert [s.describe(ws) for s in skipped] == ["goals/y.json: its image y.png is missing"]
+    for bad in ("../victim", "/tmp/victim", "..", "x/../../victim"):
+        for action in (store.delete, store.load, lambda n: store.rename(n, "z"), lambda n: store.rename("x", n)):
+            with pytest.raises(RecordingError, match="goal name"):
+                action(bad)
+    # the Goals panel deletes the goal it lists: goals/x.*, and nothing outside goals/
+    with Studio(StudioConfig(port=0, workspace=ws)) as studio:
+        panel = studio.panels["goals"]
+        assert studio.state.active_goal == "x" and panel.active.options == ("x",)
+        panel._delete()
+        assert studio.state.active_goal is None
+    assert not list((ws / "goals").glob("x*"))
+    assert all(v.read_bytes() == b"not yours" for v in victims)
+
+
+def test_goal_images_are_validated_before_decoding(tmp_path, monkeypatch):
+    store = GoalStore(tmp_path / "goals")
+    gray = cv2.imencode(".png", frame()[:, :, 0])[1].tobytes()
+    with pytest.raises(RecordingError, match="grayscale"):
+        decode_goal_image(gray, "gray.png", NATIVE)
+    rgba = np.dstack([frame(), np.zeros(NATIVE, np.uint8)])
+    with pytest.raises(RecordingError, match="fully transparent"):
+        store.save_upload(cv2.imencode(".png", rgba)[1].tobytes(), "clear.png", NATIVE)
+    rgba[..., 3] = 255
+    rgba[:10, :10, 3] = 128
+    with pytest.raises(RecordingError, match="100 transparent or partly transparent pixels"):
+        decode_goal_image(cv2.imencode(".png", rgba)[1].tobytes(), "patchy.png", NATIVE)
+    rgba[..., 3] = 255  # opaque: the alpha channel is dropped
+    opaque, _ = decode_goal_image(cv2.imencode(".png", rgba)[1].tobytes(), "opaque.png", NATIVE)
+    assert np.array_equal(opaque, cv2.cvtColor(rgba[..., :3], cv2.COLOR_BGR2RGB))
+    # a 20000x20000 PNG of a few hundred bytes is refused from its header: nothing is decoded
+    import tactile_studio.imageio as imageio
+
+    monkeypatch.setattr(imageio.cv2, "imdecode", lambda *a: pytest.fail("decoded before the size check"))
+    with pytest.raises(RecordingError, match="20000x20000"):
+        store.save_upload(_png_header_only(20000, 20000), "huge.png", NATIVE)
+    assert not list(store.folder.iterdir())  # nothing was saved by any refused upload
+    # a goal file on disk that is refused shows as an empty tile, not a crash
+    monkeypatch.undo()
+    store.save(frame(), name="ok")
+    (store.folder / "ok_48x64.png").write_bytes(_png_header_only(20000, 20000))
+    assert store.gallery("ok").dtype == np.uint8
+    with pytest.raises(RecordingError, match="20000x20000"):
+        store.load("ok", model=True)
+
+
+FAST_GRBL = 'boot_wait_s = 0.0\npoll_interval_s = 0.02\nfeed_mm_min = 6000.0\nconnect_timeout_s = 2.0\n'
+
+
+@pytest.fixture
+def grbl_state(tmp_path):
+    """The studio's state on a fake GRBL board and a recorded sensor; (state, device, notes)."""
+    from tests.fakes import make_video
+    from tests.fakes.grbl_device import FakeGrbl
+
+    with FakeGrbl(tmp_path / "ttyGRBL") as device:
+        video = make_video(tmp_path / "gel.avi")
+        toml = tmp_path / "rig.toml"
+        toml.write_text(f'[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_GRBL}'
+                        f'[sensor]\nkind = "camera"\ndevice = "{video}"\n')
+        state = StudioState(open_rig(str(toml)), tmp_path / "ws")
+        notes = []
+        state.set_notify_sink(lambda title, body, level: notes.append((title, body, level)))
+        try:
+            yield state, device, notes
+        finally:
+            state.close()
+
+
+def _command(state, post) -> None:
+    post()
+    state._moves.join()
+
+
+def test_port_lost_while_the_devices_are_lent_ends_in_fault_and_unlock_reconnects(grbl_state):
+    from tactile_studio.errors import DeviceNotConnectedError
+
+    state, device, notes = grbl_state
+    runner = JobRunner(state.hardware, hardware_timeout_s=1.0)
+
+    def collect_on_hardware(progress, cancel):  # as the collect job does: borrow the devices
+        with state.lend_rig():
+            device.unplug()  # the USB cable is pulled while the job has the machine
+            raise DeviceNotConnectedError("the GRBL port was lost")
+
+    runner.submit(Job("collect", collect_on_hardware, uses_hardware=True))
+    status = runner.wait(30)
+    assert status.state == "failed" and "port was lost" in status.error  # the job's own error is reported
+    assert state.hardware.owner is None  # the hardware is handed back
+    assert state.rig is None and state.sample().stage_state == "fault"
+    assert notes[-1][0] == "Rig disconnected" and "Unlock" in notes[-1][1]
+    _command(state, lambda: state.post_move_by((-1.0, 0.0, 0.0)))  # a jog says what is wrong, not "wait"
+    assert "disconnected" in notes[-1][1] and "Unlock" in notes[-1][1]
+    _command(state, state.post_unlock)  # still unplugged: Unlock tries again, and says so
+    assert state.sample().stage_state == "fault" and notes[-1][0] == "Rig disconnected"
+    device.replug()
+    _command(state, state.post_unlock)
+    assert notes[-1][0] == "Reconnected" and state.sample().stage_state == "idle"
+    _command(state, lambda: state.post_move_by((-1.0, 0.0, 0.0)))
+    assert state.rig.stage.position_mm[0] == pytest.approx(-1.0, abs=1e-3)
+
+
+def test_port_lost_while_a_job_drives_the_studios_rig_ends_in_fault_and_unlock_reconnects(grbl_state):
+    state, device, notes = grbl_state
+    runner = JobRunner(state.hardware, hardware_timeout_s=1.0)
+
+    def drive(progress, cancel):  # as an MPC run does: move the studio's own rig
+        device.unplug()
+        state.rig.stage.move_by(-1.0, 0.0, 0.0)
+
+    runner.submit(Job("mpc", drive, uses_hardware=True))
+    status = runner.wait(30)
+    assert status.state == "failed" and state.hardware.owner is None
+    wait_s = time.monotonic() + 5
+    while state.sample().stage_state != "fault" and time.monotonic() < wait_s:
+        time.sleep(0.02)
+    assert state.sample().stage_state == "fault"
+    _command(state, state.post_unlock)  # the stage cannot reconnect by itself: the rig is reopened, and fails
+    assert state.sample().stage_state == "fault" and notes[-1][0] == "Rig disconnected"
+    device.replug()
+    _command(state, state.post_unlock)
+    assert notes[-1][0] == "Reconnected" and state.sample().stage_state == "idle"
+    _command(state, lambda: state.post_move_by((-1.0, 0.0, 0.0)))
+    assert state.rig.stage.position_mm[0] == pytest.approx(-1.0, abs=1e-3)
+
+
+def test_a_rig_that_fails_to_reopen_after_lending_is_a_fault_not_lent_forever(tmp_path, monkeypatch):
+    from tactile_studio.studio import state as state_module
+
+    state = StudioState(open_rig("sim:ball"), tmp_path)
+    notes = []
+    state.set_notify_sink(lambda title, body, level: notes.append((title, body, level)))
+    try:
+        monkeypatch.setattr(state_module, "open_rig", lambda spec: (_ for _ in ()).throw(OSError("no such device")))
+        with state.lend_rig():
+            pass  # the job succeeds, but the devices do not come back
+        assert state.sample().stage_state == "fault" and "no such device" in state.fault
+        assert "Unlock" in state.why_no_rig() and notes[-1][0] == "Rig disconnected"
+        monkeypatch.undo()
+        _command(state, state.post_unlock)
+        assert state.rig is not None and state.fault is None and state.sample().stage_state == "idle"
+    finally:
+        state.close()

@@ -274,9 +274,9 @@ def write_outputs(out: Path, all_results: list[dict]) -> None:
     atomic_write_bytes(out / "table1.md", lambda f: f.write(text.encode()))
 
 
-def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str], object] | None,
+def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str, str], object] | None,
               model: str | None = None, progress: Progress | None = None) -> list[dict]:
-    """Run several tasks; ``load(name_or_path)`` gives each task's predictor (default name: the task).
+    """Run several tasks; ``load(name_or_path, task)`` gives each task's predictor (default name: the task).
 
     One task writes into ``out_dir``; several write into ``out_dir/<task>/`` each, plus a
     combined ``out_dir/table1.md``.
@@ -287,7 +287,7 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
         cfg = replace(base, task=task)
         name = model or task
         wants_model = any(c in MPC_CONTROLLERS for c in cfg.controllers)
-        predictor = load(name) if (wants_model and load is not None) else None
+        predictor = load(name, task) if (wants_model and load is not None) else None
         folder = out if len(tasks) == 1 else out / task
         results.append(run_task(cfg, predictor, folder, model_name=name, progress=progress))
     if len(tasks) > 1:
@@ -296,11 +296,14 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
     return results
 
 
-def load_model(name_or_path: str):
-    """The predictor for ``--model`` (a bundled name such as ``ball``, or a checkpoint path)."""
+def load_model(name_or_path: str, task: str | None = None):
+    """The predictor for ``--model`` (a bundled name such as ``ball``, or a checkpoint path).
+
+    A model trained for another task than ``task`` is a ConfigError.
+    """
     try:
         from tactile_studio.model.checkpoint import load_predictor
     except ImportError as exc:
         raise ConfigError(f"no predictor is available to load {name_or_path!r} "
                           f"(tactile_studio.model.checkpoint: {exc}); train one or use --controller centroid") from None
-    return load_predictor(name_or_path)
+    return load_predictor(name_or_path, task=task)

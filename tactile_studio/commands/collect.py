@@ -22,7 +22,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="dataset directory, e.g. recordings/datasets/ball")
     p.add_argument("--workers", type=int, default=1, help="parallel collector processes (simulated rigs)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resume", action="store_true", help="continue an existing dataset with the same settings")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an existing dataset with the same settings; existing episode files are checked "
+                   "first, and bad ones are moved to OUT/corrupt/ and collected again")
+    p.add_argument("--verify", action="store_true",
+                   help="with --resume: decompress and check every existing file in full, not only its structure "
+                   "and actions (about 3x slower: 7400 episodes in ~13 s instead of ~5 s)")
     p.add_argument("--steps", type=int, default=None, help="actions per episode (default: 15 ball/stick, 18 die)")
     p.add_argument("--action-xy-mm", type=float, default=6.0, help="random x/y displacement bound per step (mm)")
     p.add_argument("--action-z-mm", type=float, default=0.5, help="random z displacement bound per step (mm)")
@@ -34,13 +39,22 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from tactile_studio.data.collect import CollectConfig, collect
+    from tactile_studio.errors import ConfigError
+
+    if args.verify and not args.resume:
+        raise ConfigError("--verify checks an existing dataset: use it with --resume")
 
     cfg = CollectConfig(episodes=args.episodes, num_actions=args.steps, action_xy_mm=args.action_xy_mm,
                         action_z_mm=args.action_z_mm, save_native=args.native, seed=args.seed)
     cancel = threading.Event()
     bar = tqdm(total=args.episodes, unit="ep", dynamic_ncols=True, file=sys.stdout)
 
+    shown = []
+
     def on_progress(p):  # tqdm shows the rate (episodes/s) and the ETA
+        for line in p.replaced[len(shown):]:
+            bar.write(f"corrupt: {line}")
+            shown.append(line)
         bar.update(p.done - bar.n)
 
     def on_sigint(signum, frame):
@@ -50,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         final = collect(args.rig, args.out, cfg, workers=args.workers, resume=args.resume,
-                        progress=on_progress, cancel=cancel)
+                        progress=on_progress, cancel=cancel, verify=args.verify)
     finally:
         signal.signal(signal.SIGINT, previous)
         bar.close()

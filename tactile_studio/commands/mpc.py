@@ -56,9 +56,11 @@ def build_controller(args: argparse.Namespace, task: str | None):
     if args.controller in ("centroid", "centroid_p"):
         mode = "fixed" if args.controller == "centroid" else "proportional"
         return CentroidController(CentroidConfig.for_task(task, mode=mode))
-    from tactile_studio.bench.table1 import load_model
+    from tactile_studio.model.checkpoint import load_predictor
+    from tactile_studio.rig import MODEL_SIZE
 
-    predictor = load_model(args.model or task or "ball")
+    # The rig's task: a model trained on another object is refused, not run silently.
+    predictor = load_predictor(args.model or task or "ball", task=task, image_size=MODEL_SIZE)
     base = MPCConfig(**MPC_PLUS) if args.controller == "mpc_plus" else MPCConfig()
     config = base.overridden(
         warm_start=args.warm_start or None, refine_steps=args.refine_steps, action_penalty=args.action_penalty,

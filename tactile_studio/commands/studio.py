@@ -17,6 +17,10 @@ def add_options(p: argparse.ArgumentParser, *, prefix: str = "") -> None:
                    help="sim:ball | sim:stick | sim:die | path/to/rig.toml (default sim:ball)")
     p.add_argument("--workspace", dest=f"{prefix}workspace", metavar="DIR", type=Path, default=Path("recordings"),
                    help="folder for goals/, datasets/, models/, runs/ (default recordings/)")
+    p.add_argument("--allow-origin", dest=f"{prefix}allow_origin", metavar="URL", action="append", default=None,
+                   help="also accept connections from pages at URL (scheme://host[:port], repeatable); by default "
+                        "only the studio's own page (http://127.0.0.1:PORT, http://localhost:PORT, http://HOST:PORT) "
+                        "may connect, so no other web page can move the stage")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,5 +39,6 @@ def run(args: argparse.Namespace, *, prefix: str = "") -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     config = StudioConfig(rig=getattr(args, f"{prefix}rig"), host=getattr(args, f"{prefix}host"),
-                          port=getattr(args, f"{prefix}port"), workspace=getattr(args, f"{prefix}workspace"))
+                          port=getattr(args, f"{prefix}port"), workspace=getattr(args, f"{prefix}workspace"),
+                          allow_origins=tuple(getattr(args, f"{prefix}allow_origin") or ()))
     return serve(config)

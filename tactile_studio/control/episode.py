@@ -33,6 +33,8 @@ import shutil
 import tempfile
 import threading
 import time
+import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -160,7 +162,7 @@ class RigSession:
         jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
         self.stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
         z_contact = press_to_contact(self.stage, self.in_contact, cfg)
-        self.band = DepthBand(z_contact, cfg, limits.z_mm)
+        self.band = DepthBand(z_contact, cfg, limits.z_mm, guard=self.stage)
         target = np.asarray(self.stage.position_mm, dtype=float).copy()
         target[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), self.band.lo, self.band.hi)
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
@@ -321,14 +323,15 @@ def write_run(run_dir: Path, record: RunRecord) -> Path:
 
 
 def read_image(path: Path) -> np.ndarray:
-    """An image file as RGB uint8 (H, W, 3); RecordingError if it is missing or not an image."""
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingError(f"{path}: no such image file")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise RecordingError(f"{path}: not an image OpenCV can read (expected a PNG or JPEG)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    """An image file as RGB uint8 (H, W, 3), read through :func:`tactile_studio.imageio.read_image`.
+
+    Raises:
+        RecordingError: the file is missing, not an image, over the size caps (checked before
+            decoding), grayscale, or has transparent pixels.
+    """
+    from tactile_studio import imageio  # a leaf module; imported here to keep this file's header as it is
+
+    return imageio.read_image(Path(path))
 
 
 def goal_from_file(path: Path, native_size: tuple[int, int]) -> tuple[np.ndarray, str | None]:
@@ -342,7 +345,8 @@ def goal_from_file(path: Path, native_size: tuple[int, int]) -> tuple[np.ndarray
         (RGB uint8 image, warning or None).
 
     Raises:
-        RecordingError: the file is missing or not an image.
+        RecordingError: the file is missing or not an image, too large, grayscale or transparent
+            (:func:`read_image`).
         ConfigError: the image cannot be a frame of this sensor.
     """
     image = read_image(path)
@@ -366,8 +370,15 @@ def read_run(run_dir: Path) -> RunRecord:
             arrays = {k: data[k] for k in data.files}
     except FileNotFoundError as exc:
         raise RecordingError(f"{run_dir} is not a complete run directory ({exc.filename} is missing)") from None
-    except (OSError, ValueError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise RecordingError(f"{run_dir}: unreadable run ({exc.__class__.__name__}: {exc})") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{run_dir}/run.json holds a JSON {type(meta).__name__}, expected an object")
+    for key, kind in (("controller", str), ("rig", str), ("metrics", dict), ("info", dict)):
+        if key in meta and not isinstance(meta[key], kind):
+            raise RecordingError(f"{run_dir}/run.json: {key!r} is {meta[key]!r}, expected a {kind.__name__}")
+    if "controller" not in meta or "rig" not in meta:
+        raise RecordingError(f"{run_dir}/run.json names no controller or rig: not a run written by this tool")
     return RunRecord(controller=meta["controller"], rig=meta["rig"], task=meta.get("task"),
                      goal=read_image(run_dir / "goal.png"), goal_model=read_image(run_dir / "goal_model.png"),
                      arrays=arrays, goal_truth=meta.get("goal_truth"), metrics=meta.get("metrics", {}),

@@ -23,9 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio.data.episodes import (
+    MAX_ACTION_MM,
+    MAX_ACTIONS,
     DatasetMeta,
     Episode,
+    check_episode_file,
     episode_indices,
+    episode_path,
     read_meta,
     remove_stale_temporaries,
     write_episode,
@@ -64,15 +68,21 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ConfigError(f"CollectConfig.episodes must be a positive integer, got {self.episodes!r}")
-        if self.num_actions is not None and (not isinstance(self.num_actions, int) or self.num_actions < 1):
-            raise ConfigError(f"CollectConfig.num_actions must be a positive integer, got {self.num_actions!r}")
-        if not isinstance(self.action_repeat, int) or self.action_repeat < 1:
-            raise ConfigError(f"CollectConfig.action_repeat must be a positive integer, got {self.action_repeat!r}")
+        if self.num_actions is not None and (not isinstance(self.num_actions, int)
+                                             or not 1 <= self.num_actions <= MAX_ACTIONS):
+            raise ConfigError(f"CollectConfig.num_actions must be an integer from 1 to {MAX_ACTIONS}, "
+                              f"got {self.num_actions!r}")
+        if not isinstance(self.action_repeat, int) or not 1 <= self.action_repeat <= MAX_ACTIONS:
+            raise ConfigError(f"CollectConfig.action_repeat must be an integer from 1 to {MAX_ACTIONS}, "
+                              f"got {self.action_repeat!r}")
         for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm",
                      "contact_force_n", "contact_deviation", "max_force_n", "max_deviation", "relief_mm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"CollectConfig.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("action_xy_mm", "action_z_mm"):  # what the manifest may hold (read_meta refuses more)
+            if getattr(self, name) > MAX_ACTION_MM:
+                raise ConfigError(f"CollectConfig.{name} must be at most {MAX_ACTION_MM:g} mm, got {getattr(self, name)!r}")
         for name in ("press_depth_mm", "depth_band_mm"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
@@ -93,6 +103,7 @@ class Progress:
     total: int
     written_now: int  # episodes written by this run
     elapsed_s: float
+    replaced: tuple[str, ...] = ()  # --resume: corrupt files moved to <out>/corrupt/ (and collected again), why
 
     @property
     def episodes_per_s(self) -> float:
@@ -126,7 +137,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
 
     # Press down until contact, then a random depth further.
     z_contact = press_to_contact(stage, lambda: in_contact(rig, background, cfg), cfg, check=check_cancel)
-    band = DepthBand(z_contact, cfg, limits.z_mm)
+    band = DepthBand(z_contact, cfg, limits.z_mm, guard=stage)
     commanded = np.asarray(stage.position_mm, dtype=float).copy()
     commanded[2] = band.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
     stage.move_to_holding_depth(*commanded)
@@ -207,6 +218,48 @@ def _check_resumable(existing: DatasetMeta, wanted: DatasetMeta, root: Path) -> 
                               "use the same settings or a new --out directory")
 
 
+CORRUPT_DIR = "corrupt"
+
+
+def _set_aside_corrupt(root: Path, indices: list[int], meta: DatasetMeta, *, full: bool) -> list[str]:
+    """Check every existing episode file; move the bad ones to ``root/corrupt/`` so they are collected again.
+
+    Returns one line per file moved (the file and what was wrong). If every file fails
+    (more than one), nothing is moved: the manifest rather than the files is likely wrong.
+    """
+    bad: list[tuple[Path, str]] = []
+    for index in indices:
+        path = episode_path(root, index)
+        try:
+            check_episode_file(path, meta, full=full)
+        except RecordingError as exc:
+            bad.append((path, str(exc)))
+    if len(bad) > 1 and len(bad) == len(indices):
+        raise RecordingError(f"cannot resume {root}: none of its {len(indices)} episode files fits its meta.json "
+                             f"(first: {bad[0][1]}); nothing was moved: fix meta.json, move the bad files away, "
+                             "or collect into a new --out directory")
+    lines = []
+    for path, why in bad:
+        folder = root / CORRUPT_DIR
+        folder.mkdir(exist_ok=True)
+        dest, n = folder / path.name, 0
+        while dest.exists():
+            n += 1
+            dest = folder / f"{path.stem}.{n}{path.suffix}"
+        os.replace(path, dest)
+        lines.append(f"{why} (moved to {dest.relative_to(root)}; collected again)")
+    return lines
+
+
+def _check_out_dir(root: Path) -> None:
+    for p in (root, *root.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"--out {root}: {p} is a file, not a directory; give a dataset directory "
+                                  "(it is created if missing)")
+            return
+
+
 def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: DatasetMeta, queue, cancel,
             parent_pid: int) -> None:
     try:
@@ -228,7 +281,7 @@ def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: 
 
 def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 1, resume: bool = False,
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
-            reset: ResetHook | None = None) -> Progress:
+            reset: ResetHook | None = None, verify: bool = False) -> Progress:
     """Collect ``cfg.episodes`` episodes into ``out_dir``.
 
     Args:
@@ -236,10 +289,15 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
         out_dir: the dataset directory; created if needed.
         cfg: the protocol.
         workers: processes collecting in parallel (simulated rigs only).
-        resume: continue an existing dataset (same settings) instead of refusing to touch it.
+        resume: continue an existing dataset (same settings) instead of refusing to touch it. Every
+            existing episode file is checked first (quickly: see
+            :func:`~tactile_studio.data.episodes.check_episode_file`); bad ones are moved to
+            ``out_dir/corrupt/`` and collected again (see :attr:`Progress.replaced`). ``meta.json``
+            keeps its ``extra`` and any keys this version does not know.
         progress: called after every episode written.
         cancel: set it to stop after the episodes in flight are dropped.
         reset: hardware reset hook (see :mod:`tactile_studio.data.resets`); the simulator resets itself.
+        verify: with ``resume``, decompress and check every existing file in full (slower).
 
     Returns:
         The final :class:`Progress`.
@@ -248,29 +306,35 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
     cancel = cancel or threading.Event()
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
+    _check_out_dir(root)
     with open_rig(rig_spec, seed=cfg.seed) as rig:
         cfg = cfg.for_task(rig.task)
         meta = _meta_for(rig, cfg)
         if workers > 1 and not rig.is_simulated:
             raise ConfigError("several workers need several rigs: use --workers 1 with hardware")
         existing = episode_indices(root)
+        replaced: list[str] = []
         if (root / "meta.json").exists() or existing:
             if not resume:
                 raise ConfigError(f"{root} already holds a dataset; pass --resume to continue it or choose a new --out")
-            _check_resumable(read_meta(root), meta, root)
+            old = read_meta(root)
+            _check_resumable(old, meta, root)
+            meta = replace(old, episodes=0)  # the same settings, plus its extra and unknown keys
             remove_stale_temporaries(root)
+            replaced = _set_aside_corrupt(root, existing, meta, full=verify)
+            existing = episode_indices(root)
         todo = [i for i in range(cfg.episodes) if i not in set(existing)]
         write_meta(root, replace(meta, episodes=len(existing)))
         start = time.perf_counter()
         done = len(set(existing) & set(range(cfg.episodes)))
-        state = Progress(done=done, total=cfg.episodes, written_now=0, elapsed_s=0.0)
+        state = Progress(done=done, total=cfg.episodes, written_now=0, elapsed_s=0.0, replaced=tuple(replaced))
         if progress:
             progress(state)
 
         def advance():
             nonlocal state
-            state = Progress(done=state.done + 1, total=cfg.episodes, written_now=state.written_now + 1,
-                             elapsed_s=time.perf_counter() - start)
+            state = replace(state, done=state.done + 1, written_now=state.written_now + 1,
+                            elapsed_s=time.perf_counter() - start)
             if progress:
                 progress(state)
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from tactile_studio.data.episodes import EpisodeStore, episode_path, read_episode
+from tactile_studio.data.episodes import EpisodeStore, check_episode_file, episode_path, read_episode
 from tactile_studio.errors import ConfigError, RecordingError
 
 
@@ -63,6 +63,7 @@ class TrainingWindows(Dataset):
         indices = self.store.indices()
         if not indices:
             raise RecordingError(f"{root} holds no episodes")
+        check_episode_file(episode_path(self.store.root, indices[0]), self.meta)  # the manifest fits the files
         train, val = split_episodes(indices, val_fraction, seed)
         self.episodes = {"train": train, "val": val, "all": indices}[split]
         per_episode = self.meta.num_actions + 2 - length
@@ -98,6 +99,19 @@ class TrainingWindows(Dataset):
         }
 
     def action_std_mm(self) -> np.ndarray:
-        """(3,) per-axis standard deviation of the actions over these episodes (for normalising)."""
-        acts = np.concatenate([self._episode(ep)[1] for ep in self.episodes[:512]])
-        return acts.std(axis=0).clip(1e-3)
+        """(3,) per-axis standard deviation of the actions over these episodes (for normalising).
+
+        RecordingError if it is not finite, or zero on an axis the manifest lets move (the
+        actions are broken); an axis collected with a bound of 0 mm gets 1e-3 mm.
+        """
+        shown = self.episodes[:512]
+        acts = np.concatenate([self._episode(ep)[1] for ep in shown]).astype(np.float64)  # (N, 3) mm
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite input: refused just below
+            std = acts.std(axis=0)
+        moving = np.asarray(self.meta.action_bounds_mm) > 0
+        if not np.isfinite(std).all() or (std[moving] < 1e-6).any():
+            raise RecordingError(
+                f"{self.store.root}: the actions of episodes {shown[0]}..{shown[-1]} have a per-axis std of "
+                f"{std.tolist()} mm; it must be finite, and > 0 on every axis the manifest's action_bounds_mm "
+                f"{list(self.meta.action_bounds_mm)} lets move: the episodes' actions are broken, recollect them")
+        return std.clip(1e-3).astype(np.float32)

@@ -32,7 +32,9 @@ truth_stick_deg     float32  (T+1, 2)              deg   stick deflection (stick
 from __future__ import annotations
 
 import json
+import math
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,6 +85,16 @@ class Episode:
                 "timestamps": self.timestamps, "contact": self.contact, **self.optional}
 
 
+# Sanity bounds of a manifest: far beyond any real dataset, small enough that nothing
+# derived from them (windows per episode, arrays per episode) can exhaust memory.
+MAX_ACTIONS = 10_000  # actions per episode (the paper: 15-18)
+MAX_IMAGE_SIDE = 8192  # px
+MAX_ACTION_MM = 1000.0  # per-step displacement: no stage moves a metre in one step
+MAX_POSITION_MM = 100_000.0
+_META_KEYS = ("format_version", "rig", "task", "image_size", "native_size", "action_repeat", "action_bounds_mm",
+              "num_actions", "seed", "episodes", "extra")
+
+
 @dataclass(frozen=True)
 class DatasetMeta:
     """The manifest of a dataset directory."""
@@ -98,9 +110,11 @@ class DatasetMeta:
     episodes: int = 0
     format_version: int = FORMAT_VERSION
     extra: dict = field(default_factory=dict)
+    other_keys: dict = field(default_factory=dict)  # keys of a newer writer, kept when rewriting
 
     def to_json(self) -> dict:
-        return {"format_version": self.format_version, "rig": self.rig, "task": self.task,
+        return {**self.other_keys,
+                "format_version": self.format_version, "rig": self.rig, "task": self.task,
                 "image_size": list(self.image_size),
                 "native_size": None if self.native_size is None else list(self.native_size),
                 "action_repeat": self.action_repeat, "action_bounds_mm": list(self.action_bounds_mm),
@@ -108,19 +122,64 @@ class DatasetMeta:
 
     @classmethod
     def from_json(cls, data: dict, source: Path) -> DatasetMeta:
-        try:
-            version = int(data["format_version"])
-            if version != FORMAT_VERSION:
-                raise RecordingError(f"{source}: format version {version}, this tool reads version {FORMAT_VERSION}")
-            native = data.get("native_size")
-            return cls(rig=str(data["rig"]), task=data.get("task"), image_size=tuple(data["image_size"]),
-                       native_size=None if native is None else tuple(native),
-                       action_repeat=int(data["action_repeat"]),
-                       action_bounds_mm=tuple(float(v) for v in data["action_bounds_mm"]),
-                       num_actions=int(data["num_actions"]), seed=int(data["seed"]),
-                       episodes=int(data.get("episodes", 0)), extra=dict(data.get("extra", {})))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise RecordingError(f"{source}: malformed manifest ({exc!r}); expected the keys of DatasetMeta") from None
+        """Validate every field (type and range); RecordingError names ``source``, the key and what is right."""
+        if not isinstance(data, dict):
+            raise RecordingError(f"{source}: malformed manifest: expected a JSON object with the keys of DatasetMeta")
+        missing = [k for k in ("format_version", "rig", "image_size", "action_repeat", "action_bounds_mm",
+                               "num_actions", "seed") if k not in data]
+        if missing:
+            raise RecordingError(f"{source}: malformed manifest: missing {', '.join(missing)}")
+
+        def bad(key: str, expected: str):
+            raise RecordingError(f"{source}: {key} must be {expected}, got {data[key]!r}")
+
+        def integer(key: str, lo: int, hi: int | None, what: str) -> int:
+            v = data[key]
+            if not _is_int(v) or v < lo or (hi is not None and v > hi):
+                bad(key, f"an integer from {lo}" + (f" to {hi}" if hi is not None else "") + f" ({what})")
+            return int(v)
+
+        def size(key: str) -> tuple[int, int]:
+            v = data[key]
+            if not (isinstance(v, list) and len(v) == 2 and all(_is_int(x) and 1 <= x <= MAX_IMAGE_SIDE for x in v)):
+                bad(key, f"[height, width] in pixels, each from 1 to {MAX_IMAGE_SIDE}")
+            return int(v[0]), int(v[1])
+
+        if not _is_int(data["format_version"]):
+            bad("format_version", f"the integer {FORMAT_VERSION}")
+        if data["format_version"] != FORMAT_VERSION:
+            raise RecordingError(f"{source}: format version {data['format_version']}, "
+                                 f"this tool reads version {FORMAT_VERSION}")
+        if not isinstance(data["rig"], str) or not data["rig"]:
+            bad("rig", "the rig spec it was recorded on (a non-empty string, e.g. 'sim:ball')")
+        if data.get("task") is not None and not isinstance(data["task"], str):
+            bad("task", "a task name (ball, stick, die) or null")
+        bounds = data["action_bounds_mm"]
+        if not (isinstance(bounds, list) and len(bounds) == 3
+                and all(_is_number(v) and 0 <= v <= MAX_ACTION_MM for v in bounds)):
+            bad("action_bounds_mm", f"3 numbers from 0 to {MAX_ACTION_MM:g} (+- mm per step in x, y, z)")
+        if data.get("native_size") is not None:
+            native = size("native_size")
+        else:
+            native = None
+        if not isinstance(data.get("extra", {}), dict):
+            bad("extra", "a JSON object")
+        return cls(rig=data["rig"], task=data.get("task"), image_size=size("image_size"), native_size=native,
+                   action_repeat=integer("action_repeat", 1, MAX_ACTIONS, "steps each random action is held"),
+                   action_bounds_mm=tuple(float(v) for v in bounds),
+                   num_actions=integer("num_actions", 1, MAX_ACTIONS, "actions per episode"),
+                   seed=integer("seed", 0, None, "the collection seed"),
+                   episodes=integer("episodes", 0, None, "episodes written") if "episodes" in data else 0,
+                   extra=dict(data.get("extra", {})),
+                   other_keys={k: v for k, v in data.items() if k not in _META_KEYS})
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def write_meta(root: Path, meta: DatasetMeta) -> None:
@@ -165,29 +224,50 @@ def remove_stale_temporaries(root: Path) -> int:
     return n
 
 
-def validate_episode(arrays: dict[str, np.ndarray], meta: DatasetMeta | None, source: str) -> None:
-    """Raise RecordingError naming ``source`` and the problem if ``arrays`` break the schema."""
+def _check_layout(layout: dict[str, tuple[tuple, np.dtype]], meta: DatasetMeta | None, source: str) -> None:
+    """Names, dtypes and shapes (``name -> (shape, dtype)``) against the schema and the manifest."""
     for name in REQUIRED:
-        if name not in arrays:
+        if name not in layout:
             raise RecordingError(f"{source}: array {name!r} is missing")
-    unknown = set(arrays) - set(_SCHEMA)
+    unknown = set(layout) - set(_SCHEMA)
     if unknown:
         raise RecordingError(f"{source}: unknown arrays {sorted(unknown)}")
-    t = arrays["actions"].shape[0] if arrays["actions"].ndim == 2 else -1
-    for name, arr in arrays.items():
+    shape_a = layout["actions"][0]
+    t = shape_a[0] if len(shape_a) == 2 else -1
+    for name, (shape, arr_dtype) in layout.items():
         dtype, trailing, lead = _SCHEMA[name]
-        if arr.dtype != np.dtype(dtype):
-            raise RecordingError(f"{source}: {name} has dtype {arr.dtype}, expected {dtype}")
+        if arr_dtype != np.dtype(dtype):
+            raise RecordingError(f"{source}: {name} has dtype {arr_dtype}, expected {dtype}")
         length = t if lead == "T" else t + 1
         if trailing is None:
             size = meta.image_size if (meta and name == "images") else (meta.native_size if meta else None)
             expected = (length, *size, 3) if size else None
-            if arr.ndim != 4 or arr.shape[0] != length or arr.shape[3] != 3 or (expected and arr.shape != expected):
-                raise RecordingError(f"{source}: {name} has shape {arr.shape}, expected {expected or (length, 'H', 'W', 3)}")
-        elif arr.shape != (length, *trailing):
-            raise RecordingError(f"{source}: {name} has shape {arr.shape}, expected {(length, *trailing)}")
+            if len(shape) != 4 or shape[0] != length or shape[3] != 3 or (expected and shape != expected):
+                raise RecordingError(f"{source}: {name} has shape {shape}, expected {expected or (length, 'H', 'W', 3)}")
+        elif shape != (length, *trailing):
+            raise RecordingError(f"{source}: {name} has shape {shape}, expected {(length, *trailing)}")
     if meta is not None and t != meta.num_actions:
         raise RecordingError(f"{source}: {t} actions, the manifest says {meta.num_actions}")
+
+
+def _check_values(arrays: dict[str, np.ndarray], source: str) -> None:
+    """Actions, positions and timestamps must be finite and physically possible (NaN would poison training)."""
+    for name, limit, unit in (("actions", MAX_ACTION_MM, "mm per step"), ("positions", MAX_POSITION_MM, "mm"),
+                              ("timestamps", None, "s")):
+        arr = arrays.get(name)
+        if arr is None:
+            continue
+        ok = np.isfinite(arr) if limit is None else (np.abs(arr) <= limit)  # NaN compares False
+        if not ok.all():
+            row = int(np.argwhere(~ok)[0][0])
+            where = "finite" if limit is None else f"finite and within +-{limit:g} {unit}"
+            raise RecordingError(f"{source}: {name}[{row}] is {arr[row].tolist()}; {name} must be {where}")
+
+
+def validate_episode(arrays: dict[str, np.ndarray], meta: DatasetMeta | None, source: str) -> None:
+    """Raise RecordingError naming ``source`` and the problem if ``arrays`` break the schema."""
+    _check_layout({name: (arr.shape, arr.dtype) for name, arr in arrays.items()}, meta, source)
+    _check_values(arrays, source)
 
 
 def write_episode(root: Path, index: int, episode: Episode, meta: DatasetMeta | None = None) -> Path:
@@ -207,11 +287,53 @@ def read_episode(path: Path, meta: DatasetMeta | None = None) -> Episode:
             arrays = {name: data[name] for name in data.files}
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such episode file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
         raise RecordingError(f"{path}: unreadable or truncated episode file ({exc.__class__.__name__}: {exc})") from None
     validate_episode(arrays, meta, str(path))
     required = {name: arrays.pop(name) for name in REQUIRED}
     return Episode(**required, optional=arrays)
+
+
+_HEADER_ONLY = ("images", "native")  # the big arrays: a quick check reads only their .npy headers
+
+
+def check_episode_file(path: Path, meta: DatasetMeta | None = None, *, full: bool = False) -> None:
+    """Raise RecordingError if episode file ``path`` is unreadable or breaks the schema.
+
+    The quick check (default) opens the zip (a truncated file has no directory), reads the
+    small arrays in full and only the headers (dtype, shape) of the images. ``full``
+    decompresses everything and checks every CRC, which also finds damage inside the
+    images; it takes about 3x as long (7400 episodes: 4.6 s vs 12.6 s, warm cache, no
+    native frames; native frames make the full check some 25x slower again).
+    """
+    path = Path(path)
+    if full:
+        read_episode(path, meta)
+        return
+    try:
+        with zipfile.ZipFile(path) as zf:
+            layout, arrays = {}, {}
+            for info in zf.infolist():
+                if not info.filename.endswith(".npy"):
+                    raise RecordingError(f"{path}: unexpected member {info.filename!r} (not an array)")
+                name = info.filename[:-4]
+                with zf.open(info) as f:
+                    if name in _HEADER_ONLY:
+                        version = np.lib.format.read_magic(f)
+                        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                       else np.lib.format.read_array_header_2_0)
+                        shape, _, dtype = read_header(f)
+                        layout[name] = (tuple(shape), dtype)
+                    else:
+                        arr = np.lib.format.read_array(f, allow_pickle=False)
+                        arrays[name] = arr
+                        layout[name] = (arr.shape, arr.dtype)
+    except FileNotFoundError:
+        raise RecordingError(f"{path}: no such episode file") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
+        raise RecordingError(f"{path}: unreadable or truncated episode file ({exc.__class__.__name__}: {exc})") from None
+    _check_layout(layout, meta, str(path))
+    _check_values(arrays, str(path))
 
 
 class EpisodeStore:

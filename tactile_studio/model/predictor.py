@@ -245,8 +245,14 @@ class TactilePredictor(nn.Module):
         super().__init__()
         self.config = config
         self.task = task
-        self.register_buffer("action_std", torch.as_tensor(np.asarray(action_std_mm, np.float32)))
-        self.action_bounds_mm = np.asarray(action_bounds_mm, dtype=np.float32)
+        std = np.asarray(action_std_mm, np.float32)
+        bounds = np.asarray(action_bounds_mm, dtype=np.float32)
+        if std.shape != (3,) or not (np.isfinite(std).all() and (std > 0).all()):
+            raise ValueError(f"action_std_mm must be 3 finite numbers > 0 (mm), got {std.tolist()}")
+        if bounds.shape != (3,) or not (np.isfinite(bounds).all() and (bounds >= 0).all()):
+            raise ValueError(f"action_bounds_mm must be 3 finite numbers >= 0 (mm), got {bounds.tolist()}")
+        self.register_buffer("action_std", torch.as_tensor(std))
+        self.action_bounds_mm = bounds
         self.core = _LatentCore(config) if config.core == "latent" else _ConvLSTMCore(config)
 
     @property

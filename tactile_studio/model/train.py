@@ -132,6 +132,40 @@ def validate(model: TactilePredictor, loader, device, batches: int) -> float:
     return float(np.mean(losses)) if losses else float("nan")
 
 
+def _check_out_dir(out_dir: Path) -> None:
+    for p in (out_dir, *out_dir.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"--out {out_dir}: {p} is a file, not a directory; give a model directory "
+                                  "(it is created if missing; the checkpoint is written to OUT/model.pt)")
+            return
+
+
+def _training_state(payload: dict, path: Path) -> dict:
+    """The checkpoint's training state, checked: what ``--resume`` needs to continue."""
+    state = payload.get("training")
+    if state is None:
+        raise RecordingError(f"cannot resume {path}: it is an exported, inference-only model (no optimizer state "
+                             "or step); train from the dataset into a new --out instead, or put the training "
+                             "checkpoint it was exported from there")
+    problems = []
+    if not isinstance(state.get("optimizer"), dict):
+        problems.append("optimizer state missing")
+    step = state.get("step")
+    if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+        problems.append(f"step {step!r} is not an integer >= 0")
+    history = state.get("history")
+    if not isinstance(history, (list, tuple)) or not all(isinstance(h, (list, tuple)) and len(h) == 3 for h in history):
+        problems.append("history is not a list of (step, train loss, val loss)")
+    rng = state.get("torch_rng")
+    if not (isinstance(rng, torch.Tensor) and rng.dtype == torch.uint8 and rng.dim() == 1):
+        problems.append("torch_rng is not a uint8 tensor")
+    if problems:
+        raise RecordingError(f"cannot resume {path}: malformed training state ({'; '.join(problems)}); "
+                             "train into a new --out instead")
+    return state
+
+
 def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = False,
           progress: Callable[[TrainProgress], None] | None = None,
           cancel: threading.Event | None = None) -> TrainProgress:
@@ -151,6 +185,15 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
     torch.manual_seed(cfg.seed + rank)
     out_dir = Path(out_dir)
     ckpt_path = out_dir / "model.pt"
+    _check_out_dir(out_dir)
+    payload = state = None
+    if resume:  # before reading the dataset: a checkpoint that cannot be resumed fails at once
+        if not ckpt_path.exists():
+            raise RecordingError(f"cannot resume: {ckpt_path} does not exist")
+        payload = read_checkpoint(ckpt_path)
+        state = _training_state(payload, ckpt_path)
+    elif ckpt_path.exists():
+        raise ConfigError(f"{ckpt_path} exists; pass --resume to continue it, or choose a new --out")
 
     probe = TrainingWindows(data_dir, split="all", context=1, future=1)
     task = probe.meta.task
@@ -168,19 +211,17 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
                              action_bounds_mm=probe.meta.action_bounds_mm, task=task).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step, history = 0, []
-    if resume:
-        if not ckpt_path.exists():
-            raise RecordingError(f"cannot resume: {ckpt_path} does not exist")
-        payload = read_checkpoint(ckpt_path)
-        if payload["config"] != model.config.to_dict() or payload.get("dataset", {}).get("rig") != meta["rig"]:
+    if payload is not None:
+        if payload["config"] != model.config.to_dict() or (payload.get("dataset") or {}).get("rig") != meta["rig"]:
             raise ConfigError(f"cannot resume {ckpt_path}: it was trained with another config or dataset")
-        model.load_state_dict(payload["state_dict"])
-        state = payload["training"]
-        optimizer.load_state_dict(state["optimizer"])
-        step, history = int(state["step"]), list(state["history"])
+        try:
+            model.load_state_dict(payload["state_dict"])
+            optimizer.load_state_dict(state["optimizer"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise RecordingError(f"cannot resume {ckpt_path}: its weights or optimizer state do not fit "
+                                 f"this model ({exc.__class__.__name__}: {exc})") from None
+        step, history = state["step"], [tuple(h) for h in state["history"]]
         torch.set_rng_state(state["torch_rng"])
-    elif ckpt_path.exists():
-        raise ConfigError(f"{ckpt_path} exists; pass --resume to continue it, or choose a new --out")
 
     train_model = model
     if world > 1:
@@ -191,7 +232,7 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
     loader = DataLoader(windows["train"], batch_size=cfg.batch_size, sampler=sampler, drop_last=True)
     val_loader = DataLoader(windows["val"], batch_size=cfg.batch_size, shuffle=False)
 
-    def checkpoint():
+    def checkpoint():  # only tensors and plain data (see checkpoint.plain): it loads with weights_only=True
         if rank == 0:
             save_checkpoint(ckpt_path, model, dataset=meta, training={
                 "optimizer": optimizer.state_dict(), "step": step, "history": history,

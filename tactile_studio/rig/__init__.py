@@ -9,7 +9,7 @@ The public scripting API::
         frame = rig.sensor.read()  # RGB uint8 (240, 320, 3)
 """
 
-from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Limits, Rig, Stage, TactileSensor
+from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Limits, Rig, Stage, TactileSensor, WatchedStage
 from tactile_studio.rig.factory import SIM_SPECS, SIM_TASKS, open_rig
 from tactile_studio.rig.images import to_model_image
 
@@ -22,6 +22,7 @@ __all__ = [
     "Rig",
     "Stage",
     "TactileSensor",
+    "WatchedStage",
     "open_rig",
     "to_model_image",
 ]

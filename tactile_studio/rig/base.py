@@ -7,7 +7,9 @@ sensor up, away from the object. Images are RGB ``uint8 (H, W, 3)``.
 from __future__ import annotations
 
 import math
+import numbers
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -78,12 +80,40 @@ class Limits:
         return self.check(np.asarray(position_mm, dtype=float) + delta)
 
 
+def _is_number(value) -> bool:
+    """A real number (Python or NumPy, 0-d arrays included), but not a bool or a string."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return value.dtype.kind in "iuf"
+    return isinstance(value, (numbers.Real, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def finite_vector(values, what: str) -> np.ndarray:
-    """Three finite numbers as a float array, or StageLimitError naming the bad component."""
-    try:
-        vec = np.asarray(values, dtype=float).reshape(3)
-    except (TypeError, ValueError):
-        raise StageLimitError(f"{what} must be three numbers (x, y, z) in mm, got {values!r}") from None
+    """Three finite numbers as a float array, or StageLimitError naming the bad component.
+
+    Python and NumPy ints and floats are numbers; bools and strings are not (``"1"`` or
+    ``True`` as a move distance is a caller's bug, refused rather than read as 1 mm).
+    """
+    expected = f"{what} must be three numbers (x, y, z) in mm"
+    if isinstance(values, (str, bytes)):
+        raise StageLimitError(f"{expected}, got the string {values!r}; nothing moved")
+    if isinstance(values, np.ndarray):
+        if values.dtype.kind not in "iuf":
+            raise StageLimitError(f"{expected}, got an array of {values.dtype} {values!r}; nothing moved")
+        items = list(values.reshape(-1))
+    else:
+        try:
+            items = list(values)
+        except TypeError:
+            raise StageLimitError(f"{expected}, got {values!r} ({type(values).__name__}); nothing moved") from None
+    if len(items) != 3:
+        raise StageLimitError(f"{expected}, got {len(items)} values: {values!r}; nothing moved")
+    for i, axis in enumerate(AXES):
+        if not _is_number(items[i]):
+            raise StageLimitError(
+                f"{what} {axis} is {items[i]!r} ({type(items[i]).__name__}): {expected} "
+                "(int or float, not bool or str); nothing moved"
+            )
+    vec = np.array([float(v) for v in items])
     for i, axis in enumerate(AXES):
         if not math.isfinite(vec[i]):
             raise StageLimitError(f"{what} {axis} is {vec[i]}: moves must be finite numbers in mm; nothing moved")
@@ -131,6 +161,22 @@ class Stage(Protocol):
 
     def close(self) -> None:
         """Release the device."""
+        ...
+
+
+@runtime_checkable
+class WatchedStage(Protocol):
+    """A stage that can run a check during a move and halt there (optional, beside :class:`Stage`).
+
+    The simulated stage is one; the contact guard uses it to watch the force during
+    every move instead of splitting moves into checked sub-steps.
+    """
+
+    def move_to_watched(self, x: float, y: float, z: float, *, stop_when: Callable[[], bool],
+                        every_mm: float) -> bool:
+        """Move to (x, y, z) mm, calling ``stop_when()`` at least every ``every_mm`` of
+        travel and once more on arrival; when it returns True, halt where the stage is
+        (idle, not locked) and return False. Returns True when the move arrived."""
         ...
 
 
@@ -211,6 +257,12 @@ class Rig:
 
     def force_n(self) -> float | None:
         """The load cell's total normal force, N, where the rig has one (else None)."""
+        return None
+
+    @property
+    def gel_stiffness_n_per_mm(self) -> float | None:
+        """The gel's spring rate, N/mm, where known (the simulator); the contact guard
+        sizes its sub-steps from it. None: unknown."""
         return None
 
     def clock_s(self) -> float:

@@ -46,6 +46,9 @@ class CameraConfig:
             raise ConfigError(f"CameraConfig.device must be an index, a path or a URL, got {self.device!r}")
         if isinstance(self.device, str) and self.device.strip().isdigit():
             object.__setattr__(self, "device", int(self.device))
+        if isinstance(self.device, int) and self.device < 0:  # OpenCV can crash on a negative index
+            raise ConfigError(f"CameraConfig.device = {self.device} is not a camera: an index is 0 or more "
+                              "(0 is the first camera), or give a device path, a video file or a URL")
         for name in ("width", "height"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import difflib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +118,9 @@ def _pair(key, v):
 def _device(key, v):
     if isinstance(v, bool) or not isinstance(v, (int, str)):
         raise ConfigError(f"{key} must be a camera index (0), a device path or a video file/URL, got {v!r}")
+    if isinstance(v, int) and v < 0:
+        raise ConfigError(f"{key} = {v} is not a camera: an index is 0 or more (0 is the first camera), "
+                          "or give a device path such as \"/dev/video0\", a video file or a URL")
     return v
 
 
@@ -146,7 +149,8 @@ CAMERA_KEYS = {
 }
 SIM_STAGE_KEYS = {"kind": _str}
 SIM_SENSOR_KEYS = {"kind": _str, "offset_mm": _vec3}
-GUARD_KEYS = {"enabled": _bool, "max_deviation": _num, "max_force_n": _num, "step_mm": _num, "percentile": _num}
+GUARD_KEYS = {"enabled": _bool, "max_deviation": _num, "max_force_n": _num, "step_mm": _num, "percentile": _num,
+              "gel_stiffness_n_per_mm": _num, "force_step_fraction": _num, "release_fraction": _num}
 TOP_KEYS = ("task", "stage", "sensor", "guard")
 
 
@@ -246,9 +250,17 @@ def load_rig_config(path) -> RigConfig:
     """Read and validate a ``rig.toml`` without opening anything."""
     path = Path(path).expanduser()
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"cannot read the rig file {str(path)!r}: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} on line {line}); TOML files are UTF-8: "
+            "save the rig file as UTF-8 (an editor's 'Save with encoding', or iconv -f latin1 -t utf-8)"
+        ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -337,6 +349,7 @@ def open_stage(config: RigConfig) -> Stage:
 def build_rig(config: RigConfig, *, seed=0) -> Rig:
     """Open the devices of a validated rig file. Nothing moves."""
     spec, task = config.path, config.task
+    sim: Rig | None = None  # where the force comes from the simulator
     if isinstance(config.stage, SimStageConfig):
         sim = _open_sim_rig(task, seed)
         if isinstance(config.sensor, SimSensorConfig):
@@ -353,7 +366,8 @@ def build_rig(config: RigConfig, *, seed=0) -> Rig:
         stage = GrblStage(config.stage)
         try:
             if isinstance(config.sensor, SimSensorConfig):
-                sensor = SimFollowerSensor(stage, _open_sim_rig(task, seed), config.sensor.offset_mm)
+                sim = _open_sim_rig(task, seed)
+                sensor = SimFollowerSensor(stage, sim, config.sensor.offset_mm)
                 force = sensor.force_n
             else:
                 sensor = CameraSensor(config.sensor)
@@ -363,7 +377,11 @@ def build_rig(config: RigConfig, *, seed=0) -> Rig:
             raise
         rig = Rig(stage, sensor, spec=spec, task=task, start_mm=config.stage.start_mm)
     if config.guard is not None:
-        rig.stage = GuardedStage(rig.stage, rig.sensor, config.guard, force_n=force)
+        guard = config.guard
+        stiffness = sim.gel_stiffness_n_per_mm if sim is not None else None
+        if guard.gel_stiffness_n_per_mm is None and stiffness is not None:
+            guard = replace(guard, gel_stiffness_n_per_mm=stiffness)  # the force is the simulated gel's
+        rig.stage = GuardedStage(rig.stage, rig.sensor, guard, force_n=force)
     return rig
 
 

@@ -4,6 +4,13 @@ The guard for a rig (force where it has a load cell, else image deviation), the 
 test, pressing down until contact, and the depth band that follows the object's top.
 Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` carry the settings
 (:class:`ContactSettings`), so both protocols behave the same way on the same rig.
+
+:func:`guarded_stage` also serves anything else that moves a rig's stage (manual jogs in
+the studio, scripts)::
+
+    with open_rig("sim:die") as rig:
+        stage = guarded_stage(rig, max_force_n=6.0)  # or guarded_stage(rig, collect_config)
+        stage.move_by(0.0, 0.0, -5.0)  # ContactLimitError at 6 N, after backing off
 """
 
 from __future__ import annotations
@@ -28,11 +35,31 @@ class ContactSettings(Protocol):
     relief_mm: float  # the band's shift when the force is too high or contact is lost
 
 
-def guarded_stage(rig: Rig, cfg: ContactSettings) -> GuardedStage:
-    """The rig's stage behind the contact guard (force limit where the rig measures force)."""
+DEFAULT_MAX_FORCE_N = 6.0  # the protocols' force limit (CollectConfig, RunConfig)
+DEFAULT_MAX_DEVIATION = 120.0  # their image limit (levels), for rigs without a load cell
+
+
+def guarded_stage(rig: Rig, cfg: ContactSettings | None = None, *, max_force_n: float | None = None,
+                  max_deviation: float | None = None) -> GuardedStage:
+    """The rig's stage behind the contact guard.
+
+    The force limit applies where the rig measures force, the image limit everywhere.
+    Sub-steps are derived from the rig's gel stiffness where it knows it (the simulator:
+    a quarter of the force limit per sub-step), else the guard's default sub-step.
+
+    Args:
+        rig: any rig.
+        cfg: a protocol's settings (``CollectConfig``, ``RunConfig``) for the limits.
+        max_force_n: the force limit, N (overrides ``cfg``; default 6 N).
+        max_deviation: the image limit, levels (overrides ``cfg``; default 120).
+    """
+    if max_force_n is None:
+        max_force_n = cfg.max_force_n if cfg is not None else DEFAULT_MAX_FORCE_N
+    if max_deviation is None:
+        max_deviation = cfg.max_deviation if cfg is not None else DEFAULT_MAX_DEVIATION
     has_force = rig.force_n() is not None
-    guard = GuardConfig(max_deviation=cfg.max_deviation, max_force_n=cfg.max_force_n if has_force else None,
-                        step_mm=1.0)
+    guard = GuardConfig(max_deviation=max_deviation, max_force_n=max_force_n if has_force else None,
+                        gel_stiffness_n_per_mm=rig.gel_stiffness_n_per_mm)
     return GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
 
 
@@ -67,16 +94,30 @@ class DepthBand:
 
     A die tipping onto an edge rises into the gel (too much force: the band moves up); a
     ball rolling off the bowl's rim drops away (contact lost: the band moves down).
+
+    Args:
+        z_contact_mm: the z of first contact.
+        cfg: the protocol's settings.
+        z_limits: the stage's z travel, mm.
+        guard: the guarded stage the moves go through: when its force limit stopped a
+            move since the last update (it backed off, so the force read after the move
+            is under the limit), that counts as too much force.
     """
 
-    def __init__(self, z_contact_mm: float, cfg: ContactSettings, z_limits: tuple[float, float]):
-        self.cfg, self.z_limits = cfg, z_limits
+    def __init__(self, z_contact_mm: float, cfg: ContactSettings, z_limits: tuple[float, float], *,
+                 guard: GuardedStage | None = None):
+        self.cfg, self.z_limits, self.guard = cfg, z_limits, guard
         self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])
         self.hi = min(z_limits[1], z_contact_mm - cfg.depth_band_mm[0])
+        self._stops_seen = guard.force_stops if guard is not None else 0
 
     def update(self, force_n: float | None, touching: bool) -> None:
-        shift = self.cfg.relief_mm if force_n is not None and force_n > self.cfg.max_force_n else (
-            -self.cfg.relief_mm if not touching else 0.0)
+        """Shift the band for the newest reading: up if the force was too high, down if contact was lost."""
+        too_high = force_n is not None and force_n > self.cfg.max_force_n
+        if self.guard is not None:
+            too_high = too_high or self.guard.force_stops > self._stops_seen
+            self._stops_seen = self.guard.force_stops
+        shift = self.cfg.relief_mm if too_high else (-self.cfg.relief_mm if not touching else 0.0)
         self.lo = float(np.clip(self.lo + shift, *self.z_limits))
         self.hi = float(np.clip(self.hi + shift, self.lo, self.z_limits[1]))
 

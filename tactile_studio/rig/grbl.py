@@ -178,14 +178,23 @@ class GrblStage:
 
     def _check_settings(self) -> None:
         s, cfg = self._settings, self.config
+        travel = [s.get(130 + i) for i in range(3)]
         if self._limits is None:
-            travel = [s.get(130 + i) for i in range(3)]
             if any(t is None or t <= 0 for t in travel):
                 raise ConfigError(
                     "the machine did not report $130-$132 (max travel); set [stage.limits] in rig.toml"
                 )
             # GRBL's machine space after homing is negative: [-max travel, 0] on each axis.
             self._limits = Limits((-travel[0], 0.0), (-travel[1], 0.0), (-travel[2], 0.0))
+        for i, axis in enumerate("xyz"):
+            lo, hi = getattr(self._limits, f"{axis}_mm")
+            # A box wider than the machine can travel is a wrong number in rig.toml (or on the board).
+            if travel[i] is not None and travel[i] > 0 and hi - lo > travel[i] + 1e-6:
+                raise ConfigError(
+                    f"stage.limits.{axis}_mm [{lo:g}, {hi:g}] spans {hi - lo:g} mm, more than the machine's "
+                    f"max travel ${130 + i}={travel[i]:g} mm reported by the board on {cfg.port}; narrow "
+                    f"[stage.limits] (or correct ${130 + i} on the board if the machine really travels further)"
+                )
         if cfg.start_mm is not None and not self._limits.contains(cfg.start_mm):
             raise ConfigError(f"stage.start_mm {cfg.start_mm} lies outside the travel limits {self._limits}")
         self._warnings = gp.rate_warnings(s, cfg.feed_mm_min)

@@ -1,9 +1,23 @@
-"""The contact guard: protect the gel by refusing to press on once the image (or force) says stop.
+"""The contact guard: protect the gel by stopping a move once the force (or the image) says stop.
 
 GRBL machines have no load cell, so the guard watches how far the tactile image has moved
-away from the no-contact background; where a force is known (the simulator), it watches
-that too. Downward moves run in small sub-steps with a check before each one; lateral and
-upward moves are never blocked, so the sensor can always be backed off.
+away from the no-contact background; where a force is known (the simulator, a rig with a
+load cell), it watches that too, on every move, sideways ones included (a die that tips
+onto an edge under a sideways drag rises into the gel).
+
+- **Image limit** (every rig): checked before each downward sub-step of at most
+  ``substep_mm``; at the limit, the downward move is refused where it stands. Sideways and
+  upward moves are never blocked by the image, so the sensor can always be backed off.
+- **Force limit** (where a ``force_n()`` source is given): checked during every move that
+  is not straight up: on a :class:`~tactile_studio.rig.base.WatchedStage` (the simulator)
+  during the motion itself, on any other stage before each sub-step, and once more on
+  arrival. Sub-steps are sized from the gel's stiffness, so one sub-step adds at most
+  ``force_step_fraction`` of the limit. At the limit the guard stops, then backs off
+  straight up until the force is ``release_fraction`` of the limit below it.
+
+:meth:`GuardedStage.move_to` then raises :class:`~tactile_studio.errors.ContactLimitError`;
+:meth:`GuardedStage.move_to_holding_depth` (data collection and controller runs) instead
+carries on sideways at the relieved height, so an episode goes on.
 
 The guard is written against the :class:`~tactile_studio.rig.base.Stage` and
 :class:`~tactile_studio.rig.base.TactileSensor` protocols only, so it wraps any stage.
@@ -19,34 +33,71 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.errors import ConfigError, ContactLimitError
-from tactile_studio.rig.base import Limits, Stage, TactileSensor, finite_vector
+from tactile_studio.rig.base import Limits, Stage, TactileSensor, WatchedStage, finite_vector
 from tactile_studio.rig.images import to_model_image
 
 log = logging.getLogger(__name__)
 
 DOWNWARD_TOLERANCE_MM = 0.01  # smaller downward moves pass unguarded (0.03 N at 3.3 N/mm)
+DEFAULT_STEP_MM = 0.25  # the sub-step where the gel's stiffness is unknown (0.8 N at 3.3 N/mm)
+RELIEF_EXTRA_MM = 0.05  # each back-off rises this much past the spring's estimate
+MAX_RELIEF_MOVES = 20  # back-off moves before the guard gives up (the force does not fall)
+MAX_HOLDING_TRIES = 8  # stop-relieve-continue rounds of one move_to_holding_depth
+# During a watched move a check is one load-cell reading, so the guard checks this many
+# times per sub-step: the force then passes the limit by a fortieth of it, not a quarter.
+WATCH_CHECKS_PER_SUBSTEP = 10
+
+
+def _positive(name: str, value, *, upper: float = math.inf, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < upper):
+        bound = "a positive number" if upper == math.inf else f"in (0, {upper:g})"
+        raise ConfigError(f"GuardConfig.{name} must be {bound}{' or None' if none_ok else ''}, got {value!r}")
 
 
 @dataclass(frozen=True)
 class GuardConfig:
-    """When to stop pressing."""
+    """When to stop pressing, and how finely to check."""
 
     max_deviation: float = 60.0  # intensity levels (0-255): the guard's image measure, see deviation()
     max_force_n: float | None = None  # newtons; used only where a force_n() source is given
-    step_mm: float = 0.25  # the longest downward sub-step between two checks
+    # The longest sub-step (mm) between two checks. None: derived from the gel's stiffness
+    # where it and the force limit are known, else DEFAULT_STEP_MM. Given and derivable:
+    # the smaller of the two.
+    step_mm: float | None = None
+    gel_stiffness_n_per_mm: float | None = None  # the gel's spring rate, N/mm, where known
+    force_step_fraction: float = 0.25  # one sub-step adds at most this fraction of max_force_n
+    release_fraction: float = 0.25  # after the force limit, back off until this fraction below it
     percentile: float = 99.0  # deviation is this percentile of the per-pixel change
 
     def __post_init__(self) -> None:
-        for name in ("max_deviation", "step_mm"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < math.inf):
-                raise ConfigError(f"GuardConfig.{name} must be a positive number, got {value!r}")
-        f = self.max_force_n
-        if f is not None and (isinstance(f, bool) or not isinstance(f, (int, float)) or not (0 < f < math.inf)):
-            raise ConfigError(f"GuardConfig.max_force_n must be a positive number of newtons or None, got {f!r}")
+        _positive("max_deviation", self.max_deviation)
+        for name in ("max_force_n", "step_mm", "gel_stiffness_n_per_mm"):
+            _positive(name, getattr(self, name), none_ok=True)
+        _positive("force_step_fraction", self.force_step_fraction, upper=1.0)
+        _positive("release_fraction", self.release_fraction, upper=1.0)
         p = self.percentile
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0 < p <= 100):
             raise ConfigError(f"GuardConfig.percentile must be in (0, 100], got {p!r}")
+
+    @property
+    def force_step_mm(self) -> float | None:
+        """The travel that adds ``force_step_fraction`` of the force limit, mm (None: unknown)."""
+        if self.max_force_n is None or self.gel_stiffness_n_per_mm is None:
+            return None
+        return self.force_step_fraction * self.max_force_n / self.gel_stiffness_n_per_mm
+
+    @property
+    def substep_mm(self) -> float:
+        """The longest travel between two checks, mm (see ``step_mm``)."""
+        steps = [s for s in (self.step_mm, self.force_step_mm) if s is not None]
+        return min(steps) if steps else DEFAULT_STEP_MM
+
+    @property
+    def release_force_n(self) -> float | None:
+        """The force a back-off goes below, N."""
+        return None if self.max_force_n is None else self.max_force_n * (1.0 - self.release_fraction)
 
 
 def deviation(frame: np.ndarray, background: np.ndarray, *, percentile: float = 99.0) -> float:
@@ -64,14 +115,28 @@ def deviation(frame: np.ndarray, background: np.ndarray, *, percentile: float = 
     return float(np.percentile(change, percentile))
 
 
+@dataclass(frozen=True)
+class _Stop:
+    """Why a guarded move stopped short, and where."""
+
+    reason: str
+    by_force: bool
+
+
 class GuardedStage:
-    """A :class:`Stage` that stops pressing down when the contact limit is reached.
+    """A :class:`Stage` that stops a move when the contact limit is reached.
 
     Args:
-        stage: any stage.
+        stage: any stage; a :class:`~tactile_studio.rig.base.WatchedStage` is checked during
+            its moves, any other in sub-steps.
         sensor: the tactile sensor on it (its background() is the no-contact reference).
         config: limits and sub-step length.
-        force_n: optional callable returning the current normal force in newtons.
+        force_n: optional callable returning the current normal force in newtons; the
+            force limit applies only with it (and ``config.max_force_n``).
+
+    Attributes:
+        force_stops: how many times the force limit stopped a move (and the guard backed off).
+        last_deviation, last_force_n: the latest readings.
     """
 
     def __init__(self, stage: Stage, sensor: TactileSensor, config: GuardConfig | None = None,
@@ -81,10 +146,17 @@ class GuardedStage:
         self.config = config or GuardConfig()
         self.force_n = force_n
         self._background: np.ndarray | None = None
+        self._watched = isinstance(stage, WatchedStage)
         self.last_deviation: float | None = None
         self.last_force_n: float | None = None
+        self.force_stops = 0
 
     # ----------------------------------------------------------------- checks
+    @property
+    def watches_force(self) -> bool:
+        """Whether the force limit is active (a force source and a limit)."""
+        return self.force_n is not None and self.config.max_force_n is not None
+
     def deviation(self) -> float:
         """The current frame's deviation from the background (see :func:`deviation`)."""
         if self._background is None:
@@ -97,18 +169,25 @@ class GuardedStage:
         """Forget the cached background (after the sensor captured a new one)."""
         self._background = None
 
+    def _force_stop(self) -> _Stop | None:
+        if not self.watches_force:
+            return None
+        force = float(self.force_n())
+        self.last_force_n = force
+        if not math.isfinite(force) or force >= self.config.max_force_n:
+            return _Stop(f"force {force:.2f} N reached the limit {self.config.max_force_n:g} N", by_force=True)
+        return None
+
+    def _image_stop(self) -> _Stop | None:
+        dev = self.deviation()
+        if dev >= self.config.max_deviation:
+            return _Stop(f"image deviation {dev:.1f} reached the limit {self.config.max_deviation:g}", by_force=False)
+        return None
+
     def contact_reason(self) -> str | None:
         """Why pressing further is unsafe now, or None."""
-        cfg = self.config
-        if self.force_n is not None and cfg.max_force_n is not None:
-            force = float(self.force_n())
-            self.last_force_n = force
-            if not math.isfinite(force) or force >= cfg.max_force_n:
-                return f"force {force:.2f} N reached the limit {cfg.max_force_n:g} N"
-        dev = self.deviation()
-        if dev >= cfg.max_deviation:
-            return f"image deviation {dev:.1f} reached the limit {cfg.max_deviation:g}"
-        return None
+        stop = self._force_stop() or self._image_stop()
+        return None if stop is None else stop.reason
 
     # ----------------------------------------------------------------- Stage protocol
     @property
@@ -124,42 +203,46 @@ class GuardedStage:
         return self.stage.state
 
     def move_to(self, x: float, y: float, z: float) -> None:
-        """Move to (x, y, z) mm; downward parts in checked sub-steps (ContactLimitError on contact)."""
-        target = self.limits.check((x, y, z))
-        start = np.asarray(self.stage.position_mm, dtype=float)
-        dz = target[2] - start[2]
-        # A "downward" move of a few microns is a servo or rounding wobble of the read-back
-        # position (a stage pushed up by a hard contact reads slightly high), not a press.
-        if dz >= -DOWNWARD_TOLERANCE_MM:
-            self.stage.move_to(*target)
-            return
-        n = max(1, math.ceil(-dz / self.config.step_mm - 1e-9))
-        for i in range(1, n + 1):
-            reason = self.contact_reason()
-            if reason is not None:
-                pos = self.stage.position_mm
-                raise ContactLimitError(
-                    f"contact guard: {reason}; refused to move further down from z={pos[2]:.3f} mm "
-                    f"(target z={target[2]:.3f} mm). Move up or sideways, or raise [guard] limits"
-                )
-            self.stage.move_to(*(start + (target - start) * (i / n)))
+        """Move to (x, y, z) mm under the guard.
 
-    def move_to_holding_depth(self, x: float, y: float, z: float) -> np.ndarray:
-        """Move to (x, y, z); if the guard refuses the downward part, move only sideways.
-
-        The sideways move holds the depth where the guard stopped (a hair higher, so that a
-        wobble of the read-back position cannot make the retry a press). Returns the target
-        that was finally commanded, (3,) mm. Used by data collection and controller runs.
+        Raises:
+            ContactLimitError: a limit stopped the move. After the force limit the stage
+                has backed off straight up; after the image limit it stays where it stopped.
         """
         target = self.limits.check((x, y, z))
-        try:
-            self.move_to(*target)
-            return target
-        except ContactLimitError:
+        stop = self._guarded_move(target)
+        if stop is None:
+            return
+        relieved = self._relieve() if stop.by_force else None
+        pos = self.stage.position_mm
+        after = (f"; backed off to z={pos[2]:.3f} mm ({relieved:.2f} N)" if relieved is not None
+                 else f"; stopped at z={pos[2]:.3f} mm")
+        raise ContactLimitError(
+            f"contact guard: {stop.reason} on the way to ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) mm"
+            f"{after}. Move up or sideways, or raise [guard] limits"
+        )
+
+    def move_to_holding_depth(self, x: float, y: float, z: float) -> np.ndarray:
+        """Move to (x, y, z); where a limit stops the move, carry on sideways at a safe height.
+
+        After the image limit the move goes on at the depth where it stopped; after the
+        force limit, at the height the guard backed off to (a hair higher, so that a wobble
+        of the read-back position cannot make the retry a press). Returns where the stage
+        was finally sent, (3,) mm. Used by data collection and controller runs.
+        """
+        target = self.limits.check((x, y, z))
+        top = self.limits.z_mm[1]
+        for _ in range(MAX_HOLDING_TRIES):
+            stop = self._guarded_move(target)
+            if stop is None:
+                return target
+            if stop.by_force:
+                self._relieve()
             here = np.asarray(self.stage.position_mm, dtype=float)
-            target[2] = min(max(here[2], target[2]) + 2 * DOWNWARD_TOLERANCE_MM, self.limits.z_mm[1])
-            self.move_to(*target)
-            return target
+            target = target.copy()
+            target[2] = min(max(here[2], target[2]) + 2 * DOWNWARD_TOLERANCE_MM, top)
+        log.warning("contact guard: the move to %s kept reaching the limit; holding at %s", target, here)
+        return here
 
     def move_by(self, dx: float, dy: float, dz: float) -> None:
         """Move by (dx, dy, dz) mm, guarded as :meth:`move_to`."""
@@ -167,6 +250,93 @@ class GuardedStage:
         target = self.limits.target_for(self.stage.position_mm, delta)
         self.move_to(*target)
 
+    # ----------------------------------------------------------------- the guarded motion
+    def _guarded_move(self, target: np.ndarray) -> _Stop | None:
+        """Move toward ``target`` with the checks; None when it arrived, else why it stopped."""
+        start = np.asarray(self.stage.position_mm, dtype=float)
+        delta = target - start
+        # A "downward" move of a few microns is a servo or rounding wobble of the read-back
+        # position (a stage pushed up by a hard contact reads slightly high), not a press.
+        downward = delta[2] < -DOWNWARD_TOLERANCE_MM
+        # Straight up (x and y wobbling by as little): a back-off, never blocked.
+        straight_up = not downward and math.hypot(delta[0], delta[1]) <= DOWNWARD_TOLERANCE_MM
+        if straight_up or not (downward or self.watches_force):
+            self.stage.move_to(*target)  # backing off, or sideways without a force source
+            return None
+        stop = self._force_stop() or (self._image_stop() if downward else None)
+        if stop is not None:
+            return stop  # nothing moved
+        if self._watched:
+            return self._watched_move(target, start, downward)
+        return self._stepped_move(target, start, downward)
+
+    def _watched_move(self, target: np.ndarray, start: np.ndarray, downward: bool) -> _Stop | None:
+        step = self.config.substep_mm
+        seen: list[_Stop] = []
+        last_image_z = start[2]
+        # Where the force is watched during the move, the image was a second opinion
+        # before it; without a force, the image is read once per sub-step of descent.
+        image_in_move = downward and not self.watches_force
+
+        def stop_when() -> bool:
+            nonlocal last_image_z
+            stop = self._force_stop()
+            if stop is None and image_in_move:
+                z = float(self.stage.position_mm[2])
+                if z <= last_image_z - step:  # the image once per sub-step of descent
+                    last_image_z = z
+                    stop = self._image_stop()
+            if stop is not None:
+                seen.append(stop)
+            return stop is not None
+
+        stage: WatchedStage = self.stage  # type: ignore[assignment]
+        if stage.move_to_watched(*target, stop_when=stop_when, every_mm=step / WATCH_CHECKS_PER_SUBSTEP):
+            return None
+        return seen[-1] if seen else _Stop("the stage halted the move", by_force=False)
+
+    def _stepped_move(self, target: np.ndarray, start: np.ndarray, downward: bool) -> _Stop | None:
+        delta = target - start
+        step = self.config.substep_mm
+        # With a force source every part of the path is checked; without, only the descent.
+        length = float(np.linalg.norm(delta)) if self.watches_force else float(-delta[2])
+        n = max(1, math.ceil(length / step - 1e-9))
+        for i in range(1, n + 1):
+            if i > 1:
+                stop = self._force_stop() or (self._image_stop() if downward else None)
+                if stop is not None:
+                    return stop
+            self.stage.move_to(*(start + delta * (i / n)))
+        return self._force_stop()  # on arrival, so a move never ends above the limit
+
+    def _relieve(self) -> float:
+        """Back off straight up until the force is under the release level; returns the force, N."""
+        cfg = self.config
+        release = cfg.release_force_n
+        top = self.limits.z_mm[1]
+        self.force_stops += 1
+        force = float(self.force_n())
+        for _ in range(MAX_RELIEF_MOVES):
+            if force < release:
+                return force
+            here = np.asarray(self.stage.position_mm, dtype=float)
+            if here[2] >= top:
+                break
+            if cfg.gel_stiffness_n_per_mm is not None:
+                rise = (force - release) / cfg.gel_stiffness_n_per_mm + RELIEF_EXTRA_MM
+            else:
+                rise = cfg.substep_mm
+            self.stage.move_to(here[0], here[1], min(top, here[2] + rise))
+            force = float(self.force_n())
+            self.last_force_n = force
+        if force < release:
+            return force
+        raise ContactLimitError(
+            f"contact guard: backing off did not relieve the gel: {force:.2f} N at z="
+            f"{self.stage.position_mm[2]:.3f} mm (limit {cfg.max_force_n:g} N); check what is under the sensor"
+        )
+
+    # ----------------------------------------------------------------- pass-through
     def stop(self) -> None:
         self.stage.stop()
 
@@ -184,10 +354,10 @@ class GuardedStage:
         inner = getattr(self.stage, "info", None)
         out = dict(inner()) if callable(inner) else {}
         cfg = self.config
+        force = "-" if not self.watches_force else (
+            f"{cfg.max_force_n:g} N ({'during moves' if self._watched else 'in sub-steps'})")
         out["contact guard"] = (
-            f"max deviation {cfg.max_deviation:g}, max force "
-            f"{'-' if cfg.max_force_n is None or self.force_n is None else f'{cfg.max_force_n:g} N'}, "
-            f"sub-step {cfg.step_mm:g} mm"
+            f"max deviation {cfg.max_deviation:g}, max force {force}, sub-step {cfg.substep_mm:.3g} mm"
         )
         return out
 

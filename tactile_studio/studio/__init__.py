@@ -3,7 +3,10 @@
 One module per panel, sharing state only through :class:`~tactile_studio.studio.state.StudioState`:
 
 - ``app.py``      builds the server and the panels, runs the render thread, checks host and port
-- ``state.py``    the shared state: the rig, the hardware lock, the motion worker, events, notifications
+- ``origin.py``   only the studio's own page may connect (the Origin check in front of viser); no share links
+- ``state.py``    the shared state: the rig (open, lent or faulted), the hardware lock, the motion worker,
+                  events, notifications
+- ``workspace.py`` reads the workspace defensively: a bad run, model, dataset or goal file is skipped, named
 - ``live.py``     the live sensor frame, the model image, contact level, difference view + centroid
 - ``stage3d.py``  the CNC stage and the task's object in the 3D scene, the travel box, a drag gizmo
 - ``jog.py``      STOP / Unlock, jog buttons and step sizes, go-to, home, position readout

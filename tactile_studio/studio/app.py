@@ -5,6 +5,10 @@ the position readout and the live sensor (short, so STOP never scrolls away); th
 scene of the stage in the middle; tabs Jog | Goals | Jobs | Review on the right. Panels share a :class:`StudioState`; the render thread samples the
 rig ``fps`` times a second and hands each panel the sample, and GUI callbacks only post
 work (stage commands to the motion worker, jobs to the :class:`JobRunner`).
+
+Only the studio's own page may connect: every request with a foreign ``Origin`` is refused
+(:mod:`tactile_studio.studio.origin`, ``--allow-origin`` for others), and share links
+(public tunnels) are hidden and refused.
 """
 
 from __future__ import annotations
@@ -21,6 +25,13 @@ from pathlib import Path
 
 from tactile_studio.errors import ConfigError, TactileStudioError
 from tactile_studio.rig import Rig, open_rig
+from tactile_studio.studio.origin import (
+    OriginPolicy,
+    check_allowed_origin,
+    origin_checked_serve,
+    refuse_share_links,
+    verify_refuses_foreign_origins,
+)
 from tactile_studio.studio.state import StudioState
 
 log = logging.getLogger(__name__)
@@ -44,12 +55,17 @@ class StudioConfig:
     workspace: Path = Path("recordings")
     fps: float = 30.0  # live view rate; the spec asks for >= 25
     seed: int = 0
+    # pages besides the studio's own that may connect (--allow-origin; e.g. a reverse proxy's https://...)
+    allow_origins: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
             raise ConfigError(f"--port must be 0-65535, got {self.port!r}")
         if not 1.0 <= float(self.fps) <= 120.0:
             raise ConfigError(f"StudioConfig.fps must be 1-120, got {self.fps!r}")
+        if isinstance(self.allow_origins, str):
+            raise ConfigError(f"StudioConfig.allow_origins must be a tuple of URLs, got the string {self.allow_origins!r}")
+        object.__setattr__(self, "allow_origins", tuple(check_allowed_origin(o) for o in self.allow_origins))
 
 
 def host_warning(host: str) -> str | None:
@@ -98,6 +114,7 @@ class Studio:
         self.config = config
         self._rig = rig
         self.server = None
+        self.origin_hook = None  # the Origin check's counters (origin.ServeHook), once started
         self.state: StudioState | None = None
         self.runner = None
         self.panels: dict[str, object] = {}
@@ -124,7 +141,13 @@ class Studio:
         self._rig = rig
         if rig.is_simulated:  # jogging should look like a machine moving, not a teleport
             rig.world.config.realtime = True  # type: ignore[attr-defined]
-        server = viser.ViserServer(host=cfg.host, port=cfg.port, label="tactile-studio", verbose=False)
+        policy = OriginPolicy.for_studio(cfg.host, cfg.allow_origins)
+        try:
+            with origin_checked_serve(policy) as hook:  # see origin.py: the one place viser is patched
+                server = viser.ViserServer(host=cfg.host, port=cfg.port, label="tactile-studio", verbose=False)
+        except BaseException:
+            rig.close()
+            raise
         if cfg.port != 0 and server.get_port() != cfg.port:  # viser moves on to the next free port by itself
             taken = server.get_port()
             server.stop()
@@ -132,7 +155,11 @@ class Studio:
             raise PortBusyError(f"port {cfg.port} on {cfg.host} is already in use (viser offered {taken}); "
                                 "stop the other server or pass --port N")
         self.server = server
+        self.origin_hook = hook
         try:
+            refuse_share_links(server)
+            hook.verify()
+            verify_refuses_foreign_origins(cfg.host, server.get_port())
             self._build(server, rig)
         except BaseException:
             server.stop()
@@ -156,7 +183,7 @@ class Studio:
         state.set_notify_sink(self._notify_all)
         self.state, self.runner = state, runner
         gui = server.gui
-        gui.configure_theme(control_width="large", show_logo=False)
+        gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         gui.add_markdown(f"**tactile-studio** &nbsp; rig `{state.spec}` &nbsp; workspace `{state.workspace}`")
         warning = host_warning(self.config.host)
         if warning:

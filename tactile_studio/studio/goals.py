@@ -5,11 +5,21 @@ A goal named ``NAME`` is three files in ``recordings/goals/``::
     NAME.png          the native frame (RGB, e.g. 240x320)
     NAME_48x64.png    the model image (area-downsampled, what the predictor compares)
     NAME.json         {"name", "position_mm": [x, y, z] or null, "time": ISO 8601, "rig", "source"}
+
+A goal's identity is its file stem inside ``goals/``, validated like a typed name
+(:meth:`GoalStore.check_name`); the ``name`` inside the sidecar is informational and never
+used to build a path, so a sidecar saying ``"../victim"`` cannot make Delete or Rename touch
+anything outside the folder. Sidecars that are not JSON objects, whose stem is not a valid
+name, or whose image is missing are skipped and reported (:meth:`GoalStore.scan`). Images,
+captured or uploaded, are read through :mod:`tactile_studio.imageio` (size caps before
+decoding; grayscale and transparent images refused).
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import re
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -18,15 +28,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tactile_studio import imageio
 from tactile_studio.errors import RecordingError
+from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig import MODEL_SIZE, to_model_image
+from tactile_studio.studio import workspace
 from tactile_studio.studio.state import StudioState
 from tactile_studio.studio.strips import grid, tile
+from tactile_studio.studio.workspace import Skipped
+
+log = logging.getLogger(__name__)
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 MODEL_SUFFIX = f"_{MODEL_SIZE[0]}x{MODEL_SIZE[1]}"
-# file signatures of the formats OpenCV decodes
-_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"BM", b"II*\x00", b"MM\x00*", b"RIFF")
+MAX_UPLOAD_BYTES = 32 * 1024 * 1024  # a goal is a 240x320 frame; a photo of one is a few MB
 
 
 @dataclass(frozen=True)
@@ -42,25 +57,31 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RecordingError(f"could not encode {path.name}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data.tobytes())
-    tmp.replace(path)
+    atomic_write_bytes(path, lambda f: f.write(data.tobytes()))
+
+
+def _write_json(path: Path, data: dict) -> None:
+    atomic_write_bytes(path, lambda f: f.write(json.dumps(data, indent=2).encode()))
+
+
+def _position(value) -> tuple[float, float, float] | None:
+    """A sidecar's position_mm: three finite numbers, else None (it is informational)."""
+    if (isinstance(value, list) and len(value) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+        return tuple(float(v) for v in value)  # type: ignore[return-value]
+    return None
 
 
 def decode_goal_image(content: bytes, filename: str, native_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
     """Validate an uploaded goal image; returns (RGB uint8 at ``native_size``, warnings).
 
+    The size in bytes and in pixels is checked before anything is decoded
+    (:func:`tactile_studio.imageio.decode_image`).
+
     Raises:
-        RecordingError: not an image file, or an image that does not decode.
+        RecordingError: empty, too large, not an image, grayscale, transparent, or undecodable.
     """
-    if not content:
-        raise RecordingError(f"{filename!r} is empty")
-    if not content.startswith(_MAGIC):
-        raise RecordingError(f"{filename!r} is not an image (expected PNG, JPEG, BMP, TIFF or WebP)")
-    bgr = cv2.imdecode(np.frombuffer(content, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.size == 0:
-        raise RecordingError(f"{filename!r} looks like an image but cannot be decoded (truncated or corrupt?)")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    rgb = imageio.decode_image(content, repr(filename), max_bytes=MAX_UPLOAD_BYTES)
     warnings = []
     h, w = native_size
     if rgb.shape[:2] != (h, w):
@@ -78,15 +99,25 @@ class GoalStore:
         self.folder.mkdir(parents=True, exist_ok=True)
 
     def _paths(self, name: str) -> tuple[Path, Path, Path]:
+        """The three files of goal ``name``, always directly inside the folder (the name is checked first)."""
+        name = self.check_name(name)
         return (self.folder / f"{name}.png", self.folder / f"{name}{MODEL_SUFFIX}.png", self.folder / f"{name}.json")
 
     @staticmethod
     def check_name(name: str) -> str:
-        name = name.strip()
+        """A goal name as typed, captured or found as a file stem: one plain file name, no path."""
+        name = name.strip() if isinstance(name, str) else ""
         if not NAME_RE.match(name) or name.endswith(MODEL_SUFFIX):
             raise RecordingError(f"goal name {name!r}: use 1-64 letters, digits, '-', '_' or '.', starting with a "
                                  "letter or digit")
         return name
+
+    def _is_free_name(self, name: str) -> bool:
+        try:
+            native, _, sidecar = self._paths(name)
+        except RecordingError:
+            return False
+        return not (sidecar.exists() or native.exists())
 
     def next_name(self) -> str:
         taken = {g.name for g in self.list()}
@@ -107,8 +138,8 @@ class GoalStore:
                     rig=rig, source=source)
         _write_png(native, frame)
         _write_png(small, to_model_image(frame))
-        sidecar.write_text(json.dumps({"name": goal.name, "position_mm": None if pos is None else list(pos),
-                                       "time": goal.time, "rig": goal.rig, "source": goal.source}, indent=2))
+        _write_json(sidecar, {"name": goal.name, "position_mm": None if pos is None else list(pos),
+                              "time": goal.time, "rig": goal.rig, "source": goal.source})
         return goal
 
     def save_upload(self, content: bytes, filename: str, native_size: tuple[int, int], *, rig: str = "",
@@ -117,58 +148,76 @@ class GoalStore:
         frame, warnings = decode_goal_image(content, filename, native_size)
         if name is None:
             stem = re.sub(r"[^A-Za-z0-9_.-]", "-", Path(filename).stem).strip("-.")[:48]
-            name = stem if stem and NAME_RE.match(stem) and not self._paths(stem)[2].exists() else None
+            name = stem if self._is_free_name(stem) else None
         return self.save(frame, name=name, rig=rig, source="upload"), warnings
 
-    def list(self) -> list[Goal]:
-        goals = []
-        for sidecar in self.folder.glob("*.json"):
+    def scan(self) -> tuple[list[Goal], list[Skipped]]:
+        """The goals in the folder (oldest first) and the sidecars that were refused, with why.
+
+        A goal is ``NAME.json`` + ``NAME.png`` with a valid ``NAME``; the name is the file
+        stem, whatever the sidecar says.
+        """
+        goals, skipped = [], []
+        for sidecar in sorted(self.folder.glob("*.json")):
+            if sidecar.name.startswith("."):
+                continue  # a writer's temporary file
             try:
-                data = json.loads(sidecar.read_text())
-                pos = data.get("position_mm")
-                goals.append(Goal(name=str(data["name"]), position_mm=None if pos is None else tuple(pos),
-                                  time=str(data.get("time", "")), rig=str(data.get("rig", "")),
-                                  source=str(data.get("source", "capture"))))
-            except (OSError, ValueError, KeyError, TypeError):
-                continue  # a foreign or broken file is not a goal
-        return sorted(goals, key=lambda g: (g.time, g.name))
+                name = self.check_name(sidecar.stem)
+                data = workspace.read_json_object(sidecar)
+                if not (self.folder / f"{name}.png").is_file():
+                    raise RecordingError(f"its image {name}.png is missing")
+            except RecordingError as exc:
+                skipped.append(Skipped(sidecar, str(exc)))
+                continue
+            if data.get("name", name) != name:
+                log.warning("goal %s: its sidecar says name %r; the goal is %r (its file name)",
+                            sidecar.name, data.get("name"), name)
+            goals.append(Goal(name=name, position_mm=_position(data.get("position_mm")),
+                              time=str(data.get("time", "")), rig=str(data.get("rig", "")),
+                              source=str(data.get("source", "capture"))))
+        return sorted(goals, key=lambda g: (g.time, g.name)), skipped
+
+    def list(self) -> list[Goal]:
+        return self.scan()[0]
 
     def load(self, name: str, *, model: bool = False) -> np.ndarray:
         """The goal's image, RGB uint8: native, or the 48x64 model image."""
         native, small, _ = self._paths(name)
-        path = small if model else native
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise RecordingError(f"goal image {path} is missing or unreadable")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return imageio.read_image(small if model else native)
 
     def rename(self, old: str, new: str) -> Goal:
+        """Rename goal ``old`` (its files inside the folder) to ``new``; RecordingError if either name is bad."""
         new = self.check_name(new)
         src, dst = self._paths(old), self._paths(new)
-        if not src[2].exists():
+        if not src[2].is_file():
             raise RecordingError(f"no goal named {old!r}")
         if dst[2].exists() or dst[0].exists():
             raise RecordingError(f"a goal named {new!r} exists already")
-        data = json.loads(src[2].read_text())
+        try:
+            data = workspace.read_json_object(src[2])
+        except RecordingError:
+            data = {}  # the sidecar is rewritten below anyway
         data["name"] = new
         for a, b in zip(src[:2], dst[:2], strict=True):
             if a.exists():
                 a.rename(b)
-        dst[2].write_text(json.dumps(data, indent=2))
+        _write_json(dst[2], data)
         src[2].unlink()
         return next(g for g in self.list() if g.name == new)
 
     def delete(self, name: str) -> None:
+        """Remove goal ``name``: only its three files inside the folder."""
         paths = self._paths(name)
-        if not paths[2].exists():
+        if not paths[2].is_file():
             raise RecordingError(f"no goal named {name!r}")
         for p in paths:
             p.unlink(missing_ok=True)
 
-    def gallery(self, active: str | None, *, cols: int = 3, scale: int = 2) -> np.ndarray:
-        """Thumbnails of every goal with its name, the active one framed in green; RGB uint8."""
+    def gallery(self, active: str | None, *, cols: int = 3, scale: int = 2,
+                goals: list[Goal] | None = None) -> np.ndarray:
+        """Thumbnails of every goal (or of ``goals``) with its name, the active one framed in green; RGB uint8."""
         tiles = []
-        for g in self.list():
+        for g in self.list() if goals is None else goals:
             try:
                 t = tile(self.load(g.name, model=True), scale=scale, label=g.name)
             except RecordingError:
@@ -190,6 +239,7 @@ class GoalsPanel:
     def __init__(self, gui, state: StudioState):
         self.state = state
         self.store = GoalStore(state.goals_dir)
+        self._reported: set[Path] = set()  # refused goal files already announced
         self.name = gui.add_text("Name", "", hint="empty: goal-001, goal-002, ...")
         self.capture = gui.add_button("Capture goal", icon="camera")
         self.capture.on_click(lambda _: self._capture())
@@ -210,22 +260,33 @@ class GoalsPanel:
         self.refresh()
 
     def refresh(self) -> None:
-        goals = self.store.list()
+        goals, skipped = self.store.scan()
+        self._report(skipped)
         names = [g.name for g in goals]
         active = self.state.active_goal if self.state.active_goal in names else None
         self.active.options = names or [NONE_OPTION]
         self.active.value = active or (names[0] if names else NONE_OPTION)
-        self.gallery.image = self.store.gallery(active)
+        self.gallery.image = self.store.gallery(active, goals=goals)
         where = ""
         if active:
             g = goals[names.index(active)]
             where = "" if g.position_mm is None else " at " + ", ".join(f"{v + 0.0:.2f}" for v in np.round(g.position_mm, 2)) + " mm"
-        self.summary.content = f"**Goals:** {len(goals)} saved; active: {active or 'none'}{where}"
+        text = f"**Goals:** {len(goals)} saved; active: {active or 'none'}{where}"
+        bad = workspace.notice(skipped, self.state.workspace, what="goal files")
+        self.summary.content = f"{text}\n\n{bad}" if bad else text
+
+    def _report(self, skipped: list[Skipped]) -> None:
+        """Announce each newly refused goal file once (log + browsers); the summary lists them all."""
+        new = [s for s in skipped if s.path not in self._reported]
+        if new:
+            self._reported |= {s.path for s in new}
+            root = self.state.workspace
+            self.state.notify("Skipped goal files", "; ".join(s.describe(root) for s in new), "warning")
 
     def _capture(self) -> None:
         frame = self.state.read_frame()
         if frame is None:
-            self.state.notify("Cannot capture", "the hardware is lent to a job", "warning")
+            self.state.notify("Cannot capture", self.state.why_no_rig(), "warning")
             return
         rig = self.state.rig
         position = None if rig is None else rig.stage.position_mm
@@ -261,7 +322,11 @@ class GoalsPanel:
         name = self.state.active_goal
         if name is None:
             return
-        self.store.delete(name)
+        try:
+            self.store.delete(name)
+        except RecordingError as exc:
+            self.state.notify("Not deleted", str(exc), "warning")
+            return
         goals = self.store.list()
         self.state.set_active_goal(goals[-1].name if goals else None)
         self.state.emit("goals", None)

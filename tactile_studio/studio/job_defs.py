@@ -141,7 +141,7 @@ def resolve_mpc_model(model, task: str | None) -> str | Path:
 
 def _check_rig(rig):
     if rig is None:
-        raise TactileStudioError("the rig is lent to another job; wait for it to finish")
+        raise TactileStudioError("the rig is not open (lent to another job, or disconnected: press Unlock)")
     if rig.stage.state == "locked":
         raise TactileStudioError("the stage is stopped: press Unlock before starting a run")
 
@@ -167,7 +167,8 @@ class _StopAwareStage:
     answered meanwhile would still be sent. Once cancelled, moves are skipped (inside the
     control loop) or refused (while the run starts: the contact search would wait
     forever); a move that fails because STOP locked the stage is the expected end of a
-    stopped run, not an error.
+    stopped run, not an error. That holds for every move: ``move_to``, ``move_by`` and the
+    contact guard's ``move_to_watched`` (offered only where the stage has one).
     """
 
     def __init__(self, stage, cancel: threading.Event):
@@ -175,21 +176,30 @@ class _StopAwareStage:
         self.in_loop = False  # set by the controller wrapper at the first act()
 
     def __getattr__(self, name):
-        return getattr(self._stage, name)
+        attr = getattr(self._stage, name)
+        if name == "move_to_watched":  # the contact guard's watched move (rig.base.WatchedStage), where the stage has one
+            def move_to_watched(x: float, y: float, z: float, *, stop_when, every_mm: float) -> bool:
+                arrived = self._guarded(attr, x, y, z, stop_when=stop_when, every_mm=every_mm)
+                return True if arrived is None else bool(arrived)  # skipped: "arrived", as move_to returns quietly
 
-    def _guarded(self, fn, *args) -> None:
+            return move_to_watched
+        return attr
+
+    def _guarded(self, fn, *args, **kwargs):
+        """``fn(*args, **kwargs)``, or None where the move was skipped or ended by STOP in the loop."""
         if self._cancel.is_set():
             if self.in_loop:
-                return
+                return None
             raise _RunStopped("cancelled before the run started")
         try:
-            fn(*args)
+            return fn(*args, **kwargs)
         except TactileStudioError:
             # STOP locks the stage first and cancels the job right after: give it a moment
             if not self._cancel.wait(1.0):
                 raise
             if not self.in_loop:
                 raise _RunStopped("stopped before the run started") from None
+            return None
 
     def move_to(self, x: float, y: float, z: float) -> None:
         self._guarded(self._stage.move_to, x, y, z)

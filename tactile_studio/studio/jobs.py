@@ -9,7 +9,10 @@ A job is a plain function ``run(progress, cancel) -> result``: ``progress(dict)`
                         '--> failed                (raised; the reason becomes a notification)
 
 A job that drives the studio's stage (``uses_hardware``) holds the studio's hardware lock
-for its whole run, so jog clicks are refused meanwhile.
+for its whole run, so jog clicks are refused meanwhile. However the job ends (returns,
+raises, is cancelled, loses a device) the lock is handed back and the status leaves
+``running``; a job that borrowed the devices hands them back through
+:meth:`StudioState.lend_rig`, which reopens them or leaves the ``fault`` that Unlock retries.
 """
 
 from __future__ import annotations
@@ -140,7 +143,10 @@ class JobRunner:
             error = f"{exc.__class__.__name__}: {exc}" if not isinstance(exc, TactileStudioError) else str(exc)
         finally:
             if job.uses_hardware and self.hardware is not None:
-                self.hardware.release(job.name)
+                try:
+                    self.hardware.release(job.name)
+                except RuntimeError:  # never leave the status "running" over a bookkeeping error
+                    log.exception("job %s could not release the hardware lock", job.name)
         state = "cancelled" if cancel.is_set() else ("failed" if error else "done")
         with self._lock:
             self._status = replace(self._status, state=state, result=result, error=error, finished_s=time.time())
@@ -262,8 +268,10 @@ class JobsPanel:
                                            lend_rig=self.state.lend_rig if hardware else None)
 
     def _datasets(self) -> list[str]:
-        folder = self.state.datasets_dir
-        return sorted(p.name for p in folder.iterdir() if (p / "meta.json").is_file()) if folder.is_dir() else []
+        """Datasets whose manifest reads (a bad one is listed as skipped in the Review tab)."""
+        from tactile_studio.studio.workspace import scan_datasets
+
+        return sorted(p.name for p in scan_datasets(self.state.datasets_dir)[0])
 
     def _refresh_datasets(self) -> None:
         names = self._datasets() or ["(no datasets)"]
@@ -289,10 +297,16 @@ class JobsPanel:
             raise TactileStudioError("no active goal: capture or select one in the Goals tab")
         return self.state.goals_dir / f"{self.state.active_goal}.png"
 
+    def _rig(self):
+        rig = self.state.rig
+        if rig is None:
+            raise TactileStudioError(self.state.why_no_rig())
+        return rig
+
     def _mpc_job(self):
         choice = self.mpc_model.value
         model = None if choice == self._defs.BUNDLED else self.state.models_dir / choice
-        return self._defs.make_mpc_job(self.state.rig, self._goal_path(), model, steps=int(self.mpc_steps.value),
+        return self._defs.make_mpc_job(self._rig(), self._goal_path(), model, steps=int(self.mpc_steps.value),
                                        cem_samples=int(self.cem_samples.value), cem_iters=int(self.cem_iters.value),
                                        refine_steps=int(self.refine_steps.value),
                                        action_penalty=float(self.action_penalty.value),
@@ -300,7 +314,7 @@ class JobsPanel:
                                        run_dir=self.state.runs_dir / f"mpc-{datetime.now():%Y%m%d-%H%M%S}")
 
     def _centroid_job(self):
-        return self._defs.make_centroid_job(self.state.rig, self._goal_path(), steps=int(self.mpc_steps.value),
+        return self._defs.make_centroid_job(self._rig(), self._goal_path(), steps=int(self.mpc_steps.value),
                                             run_dir=self.state.runs_dir / f"centroid-{datetime.now():%Y%m%d-%H%M%S}")
 
     # -- showing (runner thread) ---------------------------------------------------------

@@ -43,9 +43,12 @@ def contact_text(force_n: float | None, frame: np.ndarray | None, background: np
     return f"**Contact level:** {deviation(frame, background):.0f} / 255 (image change)"
 
 
-def lent_placeholder(shape: tuple[int, int]) -> np.ndarray:
+NO_FRAME_TEXT = {"lent": "hardware lent to a job", "fault": "rig disconnected: press Unlock"}
+
+
+def lent_placeholder(shape: tuple[int, int], text: str = NO_FRAME_TEXT["lent"]) -> np.ndarray:
     img = np.full((*shape, 3), 35, np.uint8)
-    cv2.putText(img, "hardware lent to a job", (10, shape[0] // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+    cv2.putText(img, text, (10, shape[0] // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
                 (230, 230, 230), 1, cv2.LINE_AA)
     return img
 
@@ -63,13 +66,18 @@ class LivePanel:
                                      hint="show |frame - background| x4 with the pressure centroid")
         self.contact = gui.add_markdown("**Force:** -")
         self._contact_text = ""
+        self._placeholder: str | None = None  # the no-frame text on show
         self.frames_shown = 0
 
     def update(self, sample: Sample) -> None:
         if sample.frame is None:
-            self.frame.image = lent_placeholder(self.frame.image.shape[:2])
-            self._set_contact("**Contact:** hardware lent to a job")
+            text = NO_FRAME_TEXT.get(sample.stage_state, NO_FRAME_TEXT["lent"])
+            if self._placeholder != text:  # the same picture 30 times a second would only load the link
+                self._placeholder = text
+                self.frame.image = lent_placeholder(self.frame.image.shape[:2], text)
+            self._set_contact(f"**Contact:** {text}")
             return
+        self._placeholder = None
         frame, background = sample.frame, sample.background
         if self.diff.value and background is not None:
             shown = difference_view(frame, background)

@@ -6,21 +6,29 @@ frame side by side, its metrics, and, step by step, the frames the best plan pre
 against the real frames that followed (MPC), or all its frames (the centroid baseline).
 A model shows the validation film strip and the numbers ``tactile-studio train`` leaves
 beside it (``strip.png``, ``eval.json``).
+
+A file that cannot be read never stops the panel: the workspace is scanned defensively
+(:mod:`tactile_studio.studio.workspace`), refused files are listed in a visible line under
+the recordings, and an item that fails when opened says why in place of its view.
 """
 
 from __future__ import annotations
 
-import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_meta
+from tactile_studio import imageio
+from tactile_studio.data.episodes import EpisodeStore, episode_indices, episode_path, read_meta
 from tactile_studio.errors import RecordingError
+from tactile_studio.studio import workspace
 from tactile_studio.studio.state import StudioState
 from tactile_studio.studio.strips import caption, compare_rows, frames_grid, hstack, tile, vstack
+from tactile_studio.studio.workspace import Skipped
+
+log = logging.getLogger(__name__)
 
 NOTHING = "(nothing recorded yet)"
 STRIP_COLS = 4  # 48x64 tiles at 2x: four across fill the panel
@@ -34,25 +42,22 @@ class Entry:
     path: Path
 
 
-def _newest_first(dirs) -> list[Path]:
-    return sorted(dirs, key=lambda p: p.stat().st_mtime, reverse=True)
+def list_entries(datasets_dir: Path, runs_dir: Path, models_dir: Path | None = None, *,
+                 skipped: list[Skipped] | None = None) -> list[Entry]:
+    """Datasets (folders with a valid meta.json), complete runs (``run.json``, any depth under
+    ``runs_dir``) and models (folders with a ``model.pt``), newest first within each kind.
 
-
-def list_entries(datasets_dir: Path, runs_dir: Path, models_dir: Path | None = None) -> list[Entry]:
-    """Datasets (folders with a meta.json), complete runs (``run.json``, any depth under
-    ``runs_dir``) and models (folders with a ``model.pt``), newest first within each kind."""
-    from tactile_studio.control.episode import list_runs
-
-    out = []
-    if datasets_dir.is_dir():
-        dirs = [p for p in datasets_dir.iterdir() if p.is_dir() and not p.name.startswith(".")
-                and (p / "meta.json").is_file()]
-        out += [Entry(f"dataset: {p.name}", "dataset", p) for p in _newest_first(dirs)]
-    runs = [p for p in list_runs(runs_dir) if not any(part.startswith(".") for part in p.relative_to(runs_dir).parts)]
-    out += [Entry(f"run: {p.relative_to(runs_dir).as_posix()}", "run", p) for p in _newest_first(runs)]
-    if models_dir is not None and models_dir.is_dir():
-        dirs = [p for p in models_dir.iterdir() if p.is_dir() and (p / "model.pt").is_file()]
-        out += [Entry(f"model: {p.name}", "model", p) for p in _newest_first(dirs)]
+    A dataset or run with a bad file is left out; it and a model's bad ``eval.json`` are
+    appended to ``skipped`` (when given).
+    """
+    datasets, bad = workspace.scan_datasets(Path(datasets_dir))
+    runs, bad_runs = workspace.scan_runs(Path(runs_dir))
+    models, bad_models = workspace.scan_models(Path(models_dir)) if models_dir is not None else ([], [])
+    if skipped is not None:
+        skipped += [*bad, *bad_runs, *bad_models]
+    out = [Entry(f"dataset: {p.name}", "dataset", p) for p in datasets]
+    out += [Entry(f"run: {p.relative_to(runs_dir).as_posix()}", "run", p) for p in runs]
+    out += [Entry(f"model: {p.name}", "model", p) for p in models]
     return out
 
 
@@ -148,28 +153,37 @@ def run_view(root: Path, step: int | None = None, record=None) -> tuple[np.ndarr
     return vstack(parts), text
 
 
+def _eval_lines(report: Path) -> list[str]:
+    """The numbers of a model's eval.json as markdown list items; a bad file gives one line saying why."""
+    try:
+        data = workspace.read_json_object(report)
+        lines = [f"- {key}: {_fmt(data[key])}" for key in ("steps", "train_loss", "val_loss", "ratio_last_step",
+                                                            "windows", "wall_s") if data.get(key) is not None]
+        mse, copy = data.get("per_step_mse"), data.get("per_step_copy_last")
+        if mse and copy:
+            lines.append(f"- held-out MSE at step {len(mse)}: {float(mse[-1]):.5f} (copy-last {float(copy[-1]):.5f})")
+        return lines
+    except RecordingError as exc:
+        return [f"- eval.json skipped: {exc}"]
+    except (TypeError, ValueError, KeyError, IndexError) as exc:  # numbers of the wrong shape
+        return [f"- eval.json skipped: unexpected contents ({exc.__class__.__name__}: {exc})"]
+
+
 def model_view(root: Path) -> tuple[np.ndarray, str]:
     """(image, markdown) for a model directory: its validation strip and its eval.json numbers."""
     lines = [f"**{root.name}**"]
     report = root / "eval.json"
-    if report.is_file():
-        try:
-            data = json.loads(report.read_text())
-            for key in ("steps", "train_loss", "val_loss", "ratio_last_step", "windows", "wall_s"):
-                if data.get(key) is not None:
-                    lines.append(f"- {key}: {_fmt(data[key])}")
-            mse, copy = data.get("per_step_mse"), data.get("per_step_copy_last")
-            if mse and copy:
-                lines.append(f"- held-out MSE at step {len(mse)}: {mse[-1]:.5f} (copy-last {copy[-1]:.5f})")
-        except (OSError, ValueError) as exc:
-            lines.append(f"- eval.json unreadable: {exc}")
+    if report.exists():
+        lines += _eval_lines(report)
     else:
         lines.append("- no eval.json (written by `tactile-studio train`)")
     image = None
     strip = root / "strip.png"
-    if strip.is_file():
-        bgr = cv2.imread(str(strip), cv2.IMREAD_COLOR)
-        image = None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if strip.exists():
+        try:
+            image = imageio.read_image(strip)
+        except RecordingError as exc:
+            lines.append(f"- strip.png skipped: {exc}")
     if image is None:
         lines.append("- no validation strip (strip.png, written by `tactile-studio train`)")
         image = tile(None, label="no validation strip")
@@ -185,6 +199,8 @@ class ReviewPanel:
         self.state = state
         self._entries: list[Entry] = []
         self._run_cache = None  # (path, record): the planned steps of the run on show
+        self.skipped: list[Skipped] = []  # found by the last scan, plus what failed when opened
+        self._reported: set[Path] = set()  # skipped files already announced
         self.source = gui.add_dropdown("Recording", [NOTHING])
         self.source.on_update(lambda _: self._show())
         refresh = gui.add_button("Refresh", icon="refresh")
@@ -196,23 +212,47 @@ class ReviewPanel:
         self.step.on_update(lambda _: self._show())
         self.info = gui.add_markdown("")
         self.image = gui.add_image(tile(None, label="nothing selected"), format="png")
+        self.skipped_md = gui.add_markdown("")
         for topic in ("datasets", "runs", "models"):
             state.on(topic, lambda _: self.refresh())
         self.refresh()
 
     def refresh(self) -> None:
-        self._entries = list_entries(self.state.datasets_dir, self.state.runs_dir, self.state.models_dir)
+        skipped: list[Skipped] = []
+        self._entries = list_entries(self.state.datasets_dir, self.state.runs_dir, self.state.models_dir,
+                                     skipped=skipped)
+        self.skipped = skipped
+        self._show_skipped()
         labels = [e.label for e in self._entries] or [NOTHING]
         current = self.source.value
         self.source.options = labels
         self.source.value = current if current in labels else labels[0]
         self._show()
 
+    def _show_skipped(self) -> None:
+        """The visible line of refused files; each newly refused file is announced once (log + browsers)."""
+        root = self.state.workspace
+        self.skipped_md.content = workspace.notice(self.skipped, root, what="files in the workspace")
+        new = [s for s in self.skipped if s.path not in self._reported]
+        if new:
+            self._reported |= {s.path for s in new}
+            self.state.notify("Skipped unreadable files", "; ".join(s.describe(root) for s in new), "warning")
+
+    def _opened_badly(self, entry: Entry, path: Path, exc: Exception) -> None:
+        """An item that passed the scan but failed when opened: say why in its place, and list it."""
+        reason = workspace.reason_for(exc, path)
+        self.info.content = f"cannot show {entry.label}: {reason}"
+        self.image.image = tile(None, label="unreadable")
+        if all(s.path != Path(path) for s in self.skipped):
+            self.skipped.append(Skipped(Path(path), reason))
+            self._show_skipped()
+
     def _entry(self) -> Entry | None:
         return next((e for e in self._entries if e.label == self.source.value), None)
 
     def _show(self) -> None:
         entry = self._entry()
+        opening = None if entry is None else entry.path  # the file to name if it fails
         try:
             self.step.disabled = True
             self.step.visible = entry is not None and entry.kind == "run"
@@ -239,11 +279,15 @@ class ReviewPanel:
             index = int(self.episode.value)
             if index not in indices:
                 index = min(indices, key=lambda i: abs(i - index))
+            opening = episode_path(entry.path, index)
             strip, caption = episode_strip(entry.path, index)
             self.image.image = strip
             self.info.content = dataset_summary(entry.path) + f"\n\n{caption}"
-        except (RecordingError, OSError, ValueError, KeyError) as exc:
-            self.info.content = f"cannot show {entry.label if entry else '?'}: {exc}"
+        except Exception as exc:  # whatever a bad file provokes: shown in place, never a traceback
+            if entry is None:
+                raise
+            log.warning("cannot show %s: %s", entry.label, exc)
+            self._opened_badly(entry, opening, exc)
 
     def _show_run(self, root: Path) -> None:
         from tactile_studio.control.episode import read_run

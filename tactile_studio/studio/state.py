@@ -4,6 +4,12 @@ Panels never call each other. They read and change a :class:`StudioState`: the r
 whether a job has borrowed it), the :class:`HardwareLock` that lets one driver move the
 stage at a time, a motion worker that runs stage commands off the GUI threads, a tiny
 event bus (``on`` / ``emit``) and notifications.
+
+The rig is in one of three conditions: open (``rig`` is the Rig), lent (a job closed it to
+open the devices itself; ``Sample.stage_state == "lent"``) or faulted (closed, and it could
+not be reopened: ``"fault"``). A fault never sticks: Unlock tries to reopen the rig each
+time it is pressed, and an open rig whose stage cannot be unlocked (a lost port that does
+not come back by itself) is closed and reopened the same way.
 """
 
 from __future__ import annotations
@@ -20,8 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_studio.errors import TactileStudioError
+from tactile_studio.errors import ConfigError, DeviceNotConnectedError, TactileStudioError
 from tactile_studio.rig import Rig, open_rig
+from tactile_studio.rig.contact import guarded_stage
+from tactile_studio.rig.guard import GuardedStage
 
 log = logging.getLogger(__name__)
 
@@ -103,11 +111,18 @@ class StudioState:
         self.native_size: tuple[int, int] = tuple(rig.sensor.native_size)  # type: ignore[assignment]
         self.workspace = Path(workspace)
         for sub in ("goals", "datasets", "models", "runs"):
-            (self.workspace / sub).mkdir(parents=True, exist_ok=True)
+            folder = self.workspace / sub
+            if folder.exists() and not folder.is_dir():
+                raise ConfigError(f"{folder} is a file, but the studio keeps its {sub} there: move it away "
+                                  "or choose another --workspace")
+            folder.mkdir(parents=True, exist_ok=True)
         self.hardware = HardwareLock()
         self.cancel_jobs = cancel_jobs or (lambda: None)
         self.active_goal: str | None = None
         self._rig: Rig | None = rig
+        self._manual_guard: tuple[Rig, GuardedStage] | None = None
+        self._lent = False  # a job has closed the rig to open the devices itself
+        self._fault: str | None = None  # why the rig is closed and could not be reopened
         self._background = rig.sensor.background()
         self._swap = threading.Lock()  # held while reading the rig and while swapping it out
         self._stop_on_return = False
@@ -163,8 +178,19 @@ class StudioState:
     # -- the rig ------------------------------------------------------------------------
     @property
     def rig(self) -> Rig | None:
-        """The rig, or None while a job has borrowed the hardware (see :meth:`lend_rig`)."""
+        """The rig, or None while a job has borrowed the hardware (:meth:`lend_rig`) or after a fault."""
         return self._rig
+
+    @property
+    def fault(self) -> str | None:
+        """Why the rig is closed and could not be reopened (None when it is open or lent)."""
+        return self._fault
+
+    def why_no_rig(self) -> str:
+        """What to tell a user whose action needs the rig while there is none."""
+        if self._fault is not None:
+            return f"the rig is disconnected ({self._fault}); press Unlock to reconnect"
+        return "the hardware is lent to a job; wait or press STOP"
 
     def read_frame(self) -> np.ndarray | None:
         """A fresh native frame, RGB uint8 (H, W, 3), or None while the rig is lent."""
@@ -176,7 +202,8 @@ class StudioState:
         with self._swap:
             rig = self._rig
             if rig is None:
-                return Sample(None, self._background, None, "lent", None, time_s=time.monotonic())
+                state = "fault" if self._fault is not None else "lent"
+                return Sample(None, self._background, None, state, None, time_s=time.monotonic())
             frame = rig.sensor.read()
             truth = rig.ground_truth() if (with_truth and rig.is_simulated) else None
             return Sample(frame=frame, background=self._background, position_mm=np.asarray(rig.stage.position_mm),
@@ -189,21 +216,59 @@ class StudioState:
         """Close the studio's rig for a job that opens the hardware itself, then reopen it.
 
         Only for hardware (a second simulated rig is a separate world and needs no lending).
-        The caller holds the hardware lock, so no jog is in flight.
+        The caller holds the hardware lock, so no jog is in flight. Whatever the job does
+        (returns, raises, loses the port), the hardware is handed back on the way out: the
+        rig reopened, or, when it cannot be, the ``fault`` state that Unlock retries from.
+        Reopening never raises, so the job's own error (if any) is the one reported.
         """
         with self._swap:
             rig, self._rig = self._rig, None
-        if rig is not None:
-            rig.close()
+            self._lent = True
+        self._close_quietly(rig)
         try:
             yield
         finally:
-            reopened = open_rig(self.spec)
-            if self._stop_on_return:  # STOP was pressed while the job had the machine
-                reopened.stage.stop()
-                self._stop_on_return = False
+            self._reopen(after="the job")
+
+    def _close_quietly(self, rig: Rig | None) -> None:
+        if rig is None:
+            return
+        try:
+            rig.close()
+        except Exception:  # a vanished device may fail to close; it is gone either way
+            log.warning("closing the rig failed", exc_info=True)
+
+    def _reopen(self, *, after: str) -> bool:
+        """Open the rig again (after a lend, or on Unlock after a fault); False, and ``fault``, if it fails."""
+        try:
+            rig = open_rig(self.spec)
+        except Exception as exc:
+            reason = str(exc) if isinstance(exc, TactileStudioError) else f"{exc.__class__.__name__}: {exc}"
             with self._swap:
-                self._rig = reopened
+                self._rig, self._lent, self._fault = None, False, reason
+            self._stop_on_return = False  # the next Unlock is the user's explicit unlock
+            log.warning("could not reopen %s after %s: %s", self.spec, after, reason)
+            self.notify("Rig disconnected", f"{self.spec} could not be reopened after {after}: {reason}. "
+                        "Press Unlock to try again.", "error")
+            return False
+        if self._stop_on_return:  # STOP was pressed while the job had the machine
+            self._stop_on_return = False
+            try:
+                rig.stage.stop()
+            except Exception:
+                log.exception("stop after reopening failed")
+        with self._swap:
+            self._rig, self._lent, self._fault = rig, False, None
+        return True
+
+    def _reconnect(self, rig: Rig | None) -> None:
+        """Unlock after a fault: close what is left of the rig and open it again (motion worker, lock held)."""
+        if rig is not None:
+            with self._swap:
+                self._rig, self._fault = None, "reconnecting"
+            self._close_quietly(rig)
+        if self._reopen(after="Unlock"):
+            self.notify("Reconnected", f"{self.spec} is open again; the stage accepts moves", "success")
 
     # -- motion: GUI callbacks post, this worker moves -----------------------------------
     def post_move_by(self, delta_mm) -> None:
@@ -249,17 +314,27 @@ class StudioState:
         try:
             with self.hardware.hold(JOG_OWNER, timeout_s=0.5):
                 rig = self._rig
+                if rig is None and kind == "unlock" and not self._lent:
+                    self._reconnect(None)  # fault: Unlock reopens the rig, every time it is pressed
+                    return
                 if rig is None:
-                    raise HardwareBusyError("the hardware is lent to a job; wait or press STOP")
+                    if self._lent:
+                        raise HardwareBusyError(self.why_no_rig())
+                    raise DeviceNotConnectedError(self.why_no_rig())
                 stage = rig.stage
                 if kind == "move_by":
-                    stage.move_by(*args)
+                    self._manual_stage(rig).move_by(*args)
                 elif kind == "move_to":
-                    stage.move_to(*args)
+                    self._manual_stage(rig).move_to(*args)
                 elif kind == "home":
                     stage.home()
                 elif kind == "unlock":
-                    stage.unlock()
+                    try:
+                        stage.unlock()
+                    except DeviceNotConnectedError as exc:  # the stage could not reconnect by itself
+                        log.warning("unlock failed (%s): reopening the rig", exc)
+                        self._reconnect(rig)
+                        return
                     self.notify("Unlocked", "the stage accepts moves again", "success")
         except NotImplementedError:
             self.notify("No homing", "this stage has no homing cycle", "warning")
@@ -268,6 +343,12 @@ class StudioState:
         except Exception as exc:  # a driver fault must not kill the motion worker
             log.exception("stage command %s failed", kind)
             self.notify("Stage error", f"{exc.__class__.__name__}: {exc}", "error")
+
+    def _manual_stage(self, rig: Rig) -> GuardedStage:
+        """The rig's stage behind the contact guard: a jog presses no harder than a job may (6 N)."""
+        if self._manual_guard is None or self._manual_guard[0] is not rig:
+            self._manual_guard = (rig, guarded_stage(rig))  # one per rig: it caches the background
+        return self._manual_guard[1]
 
     def emergency_stop(self) -> None:
         """STOP: halt the stage now, drop queued moves, cancel the running job.
@@ -283,8 +364,8 @@ class StudioState:
             except Exception as exc:
                 log.exception("stop failed")
                 self.notify("STOP failed", f"{exc.__class__.__name__}: {exc}; use the machine's hardware stop", "error")
-        else:
-            self._stop_on_return = True
+        elif self._lent:
+            self._stop_on_return = True  # the reopened stage comes back locked
         self.cancel_jobs()
         self.emit("stopped")
         self.notify("STOPPED", "the stage is locked; press Unlock to move again", "error")

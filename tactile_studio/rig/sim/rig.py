@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
@@ -22,7 +23,11 @@ def pixel_grid(config: OpticsConfig) -> PixelGrid:
 
 
 class SimStage:
-    """The simulated CNC stage. Blocking moves; :meth:`stop` halts a move from any thread."""
+    """The simulated CNC stage. Blocking moves; :meth:`stop` halts a move from any thread.
+
+    It is also a :class:`~tactile_studio.rig.base.WatchedStage`: a check can halt a move
+    part way (the contact guard watches the load cell during every move).
+    """
 
     def __init__(self, world: SimWorld, limits: Limits):
         self._world = world
@@ -53,22 +58,32 @@ class SimStage:
     def move_to(self, x: float, y: float, z: float) -> None:
         self._move(self._limits.check((x, y, z)))
 
-    def _move(self, target_mm: np.ndarray) -> None:
+    def move_to_watched(self, x: float, y: float, z: float, *, stop_when: Callable[[], bool],
+                        every_mm: float) -> bool:
+        """Move to (x, y, z) mm, calling ``stop_when()`` at least every ``every_mm`` of travel
+        and once more after settling; returns False (the stage holds there, idle) as soon as
+        it returns True, True when the move arrived."""
+        return self._move(self._limits.check((x, y, z)), until=stop_when, check_mm=every_mm)
+
+    def _move(self, target_mm: np.ndarray, *, until: Callable[[], bool] | None = None,
+              check_mm: float = float("inf")) -> bool:
         if self._state == "locked":
             raise StageAlarmError("the stage is stopped; call unlock() before moving it again")
         self._state = "moving"
         self._target_mm = target_mm
         try:
-            completed = self._world.move(target_mm, stop=self._stop)
+            completed = self._world.move(target_mm, stop=self._stop, until=until, check_mm=check_mm)
         except BaseException:
             self._target_mm = self.position_mm
             self._state = "idle" if not self._stop.is_set() else "locked"
             raise
         if not completed:
             self._target_mm = self.position_mm
-            self._state = "locked"
-            raise StageAlarmError("the move was stopped; call unlock() before moving again")
+            if self._stop.is_set():
+                self._state = "locked"
+                raise StageAlarmError("the move was stopped; call unlock() before moving again")
         self._state = "idle"
+        return completed
 
     def stop(self) -> None:
         self._stop.set()
@@ -163,6 +178,11 @@ class SimRig(Rig):
         """The simulated load cell (the gel pad's spring force), N."""
         with self.world.lock:
             return self.world.force_n()
+
+    @property
+    def gel_stiffness_n_per_mm(self) -> float:
+        """The simulated gel's spring rate, N/mm."""
+        return self.world.config.gel_stiffness_n_per_mm
 
     def clock_s(self) -> float:
         return self.world.sim_time_s

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -25,6 +26,11 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, SimTask
 
 MM = 1e-3  # metres per millimetre
+GEL_STIFFNESS_N_PER_MM = 3.3  # the simulated gel: 0.3 mm -> 1 N, 1.5 mm -> 5 N (the contact guard sizes its steps on it)
+GEL_TRAVEL_MM = 3.0  # the gel bottoms out on its acrylic backing here
+# The backing is a hard stop: the gel's joint limit, stiffer than the tasks' STIFF_LIMIT
+# (0.004 mm past the stop at 130 N, 0.015 mm at 460 N, where that one gave 0.04 and 0.13).
+GEL_STOP = 'solreflimit="0.004 1" solimplimit="0.9999 0.99999 0.0001"'
 
 
 @dataclass
@@ -34,10 +40,10 @@ class PhysicsConfig:
     timestep_s: float = 0.002  # stable with the stiff carriage servo and the 1.4 g ball
     feed_mm_min: float = 1200.0  # a 6 mm step takes ~0.45 s: the paper's bench ran at 1.5 Hz
     settle_s: float = 0.04  # after each move, let the scene come to rest
-    gel_stiffness_n_per_mm: float = 3.3  # 0.3 mm -> 1 N, 1.5 mm -> 5 N
+    gel_stiffness_n_per_mm: float = GEL_STIFFNESS_N_PER_MM
     gel_damping_ratio: float = 0.7
     pad_mass_kg: float = 0.05  # the gel and its backing; lighter pads ring against contacts
-    gel_travel_mm: float = 3.0  # the gel bottoms out on its backing here
+    gel_travel_mm: float = GEL_TRAVEL_MM  # a hard stop (stiff joint limit), not a soft spring end
     gel_friction: float = 1.0  # silicone gel grips
     carriage_mass_kg: float = 2.0
     carriage_kp_n_per_m: float = 2e5  # a CNC does not yield: 5 N shifts it by 0.025 mm
@@ -76,7 +82,7 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
       <inertial pos="0 0 0.02" mass="{cfg.carriage_mass_kg}" diaginertia="0.001 0.001 0.001"/>
       <body name="pad" pos="0 0 0" gravcomp="1">
         <joint name="gel" type="slide" axis="0 0 1" stiffness="{k}" damping="{damping}"
-               range="-0.0002 {cfg.gel_travel_mm * MM}"/>
+               range="-0.0002 {cfg.gel_travel_mm * MM}" {GEL_STOP}/>
         <geom name="pad" type="box" size="{hx} {hy} 0.002" pos="0 0 0.002" mass="{pad_mass}"
               friction="{cfg.gel_friction} 0.005 0.0001" contype="2" conaffinity="2"
               {STIFF_CONTACT}/>
@@ -122,7 +128,9 @@ class SimWorld:
         self._stage_vadr = np.array([jnt(f"stage_{a}").dofadr[0] for a in "xyz"])
         self._gel_qadr = jnt("gel").qposadr[0]
         self._gel_vadr = jnt("gel").dofadr[0]
+        self._gel_id = jnt("gel").id
         self._gel_k = self.config.gel_stiffness_n_per_mm * 1000.0
+        self._gel_stop_m = self.config.gel_travel_mm * MM
         task.bind(self.model, self.data)
         self.teleport_carriage(task.start_mm)  # never start with the gel inside the object
 
@@ -141,8 +149,19 @@ class SimWorld:
         return max(0.0, float(self.data.qpos[self._gel_qadr]) / MM)
 
     def force_n(self) -> float:
-        """Total normal force on the gel (the simulated load cell), N."""
-        return max(0.0, float(self.data.qpos[self._gel_qadr]) * self._gel_k)
+        """Total normal force on the gel (the simulated load cell), N.
+
+        The pad's spring force; once the gel has bottomed out, plus what its backing (the
+        joint's hard stop) carries, as a load cell behind the backing would read.
+        """
+        q = float(self.data.qpos[self._gel_qadr])
+        force = max(0.0, q * self._gel_k)
+        if q >= self._gel_stop_m:
+            d = self.data
+            rows = (d.efc_type[: d.nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT) & (
+                d.efc_id[: d.nefc] == self._gel_id)
+            force += float(d.efc_force[: d.nefc][rows].sum())
+        return force
 
     def reset_data(self) -> None:
         """Forget all dynamic state (velocities, solver warm starts) before a reset, so an
@@ -163,11 +182,20 @@ class SimWorld:
             self.data.qvel[self._gel_vadr] = 0.0
             mujoco.mj_forward(self.model, self.data)
 
-    def move(self, target_mm, stop: threading.Event | None = None) -> bool:
+    def move(self, target_mm, stop: threading.Event | None = None, *, until: Callable[[], bool] | None = None,
+             check_mm: float = math.inf) -> bool:
         """Drive the carriage to ``target_mm`` along a straight line, then settle.
 
-        Returns False when ``stop`` was set during the motion (the carriage then holds
-        where it is), True when the move completed.
+        Args:
+            target_mm: (3,) where the undeformed gel surface should go, mm.
+            stop: when set during the motion, the carriage holds where it is.
+            until: called after every few physics steps (the carriage's target moving at
+                most ``check_mm`` in between) and after the settling; when it returns True
+                the carriage holds where it is. It runs outside the lock.
+            check_mm: see ``until``.
+
+        Returns:
+            True when the move completed, False when ``stop`` or ``until`` halted it.
         """
         cfg = self.config
         start = self.data.ctrl[:3].copy()
@@ -180,21 +208,32 @@ class SimWorld:
         n_settle = int(math.ceil(cfg.settle_s / cfg.timestep_s))
         wall_start = time.perf_counter()
         chunk = 10  # steps between lock releases, so readers are not starved
+        if until is not None and n_move:
+            # The smoothstep's steepest slope is 1.5 / n_move of the distance per step.
+            per_step_mm = 1.5 * distance_mm / n_move
+            chunk = max(1, int(min(chunk, check_mm / per_step_mm))) if per_step_mm > 0 else chunk
         for i0 in range(0, n_move + n_settle, chunk):
             if stop is not None and stop.is_set():
-                with self.lock:
-                    self.data.ctrl[:3] = self.data.qpos[self._stage_qadr]
+                self._hold()
                 return False
             with self.lock:
                 for i in range(i0, min(i0 + chunk, n_move + n_settle)):
                     if i < n_move:
                         self.data.ctrl[:3] = start + (target - start) * profile[i]
                     mujoco.mj_step(self.model, self.data)
+            if until is not None and until():
+                self._hold()
+                return False
             if cfg.realtime:
                 ahead_s = (i0 + chunk) * cfg.timestep_s - (time.perf_counter() - wall_start)
                 if ahead_s > 0:
                     time.sleep(ahead_s)
         return True
+
+    def _hold(self) -> None:
+        """Stop the carriage where it is (its servo target becomes its position)."""
+        with self.lock:
+            self.data.ctrl[:3] = self.data.qpos[self._stage_qadr]
 
     def settle(self, seconds: float) -> None:
         """Step the physics with the carriage holding still."""
