@@ -107,8 +107,12 @@ def test_kill_9_mid_run_leaves_a_dataset_that_loads_and_resumes(tmp_path, worker
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    time.sleep(0.5)  # orphaned workers notice the parent is gone and stop
-    written = episode_indices(out)
+    # Orphaned workers notice the parent is gone and stop; wait until no file has appeared for 1 s.
+    written, still_since = episode_indices(out), time.time()
+    while time.time() - still_since < 1.0 and time.time() < deadline + 30:
+        time.sleep(0.1)
+        if episode_indices(out) != written:
+            written, still_since = episode_indices(out), time.time()
     assert len(written) >= 4
     for i in written:  # every complete file loads
         read_episode(out / "episodes" / f"ep_{i:06d}.npz")

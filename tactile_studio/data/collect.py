@@ -271,6 +271,8 @@ def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: 
                     episode = collect_episode(rig, cfg, episode_rng(cfg.seed, index), cancel=cancel)
                 except Cancelled:
                     break
+                if os.getppid() != parent_pid:  # killed while this episode ran: it is the one in flight
+                    break
                 write_episode(Path(root), index, episode, meta)
                 queue.put(("done", index))
     except BaseException as exc:  # report, so the parent can stop the run with the reason

@@ -102,6 +102,7 @@ class FakeGrbl:
         self.jogs_started = 0
         self._reports = 0
         self._lock = threading.Lock()
+        self._links = 0  # counts unplug/replug: the serving loop drops a half-read line across them
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.master: int | None = None
@@ -124,6 +125,7 @@ class FakeGrbl:
     def unplug(self) -> None:
         """The USB cable is pulled: the pty goes away under the driver."""
         with self._lock:
+            self._links += 1
             master, self.master = self.master, None
             os.close(self.slave)
             os.close(master)
@@ -132,6 +134,7 @@ class FakeGrbl:
     def replug(self, *, reset: bool = True) -> None:
         """A new board appears at the same path (power-cycled: position zero, Idle or Alarm)."""
         with self._lock:
+            self._links += 1
             self._open_pty()
             if reset:
                 self.motion, self.queue, self.pos = None, [], [0.0, 0.0, 0.0]
@@ -168,6 +171,7 @@ class FakeGrbl:
     def _serve(self) -> None:
         line = bytearray()
         prev = 0
+        link = self._links
         while not self._stop.is_set():
             fd = self.master
             if fd is None:
@@ -175,11 +179,22 @@ class FakeGrbl:
                 continue
             try:
                 ready, _, _ = select.select([fd], [], [], 0.002)
-                data = os.read(fd, 1024) if ready else b""
-            except OSError:
-                data = b""
+            except OSError:  # closed under us by unplug()
+                ready = []
                 time.sleep(0.005)
             with self._lock:
+                # unplug() and replug() close and reopen the pty, and the new one may get the old
+                # fd number: read only under the lock and only from the link seen at select(), and
+                # drop a half-read line when the cable changed (its bytes are gone with the cable).
+                data = b""
+                if link != self._links:
+                    link = self._links
+                    line.clear()
+                elif ready and fd == self.master:
+                    try:
+                        data = os.read(fd, 1024)
+                    except OSError:
+                        data = b""
                 for byte in data:
                     if self.garbage:
                         self._send("\x7f\x13 ?=#@ garbled")
