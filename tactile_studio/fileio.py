@@ -6,6 +6,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from tactile_studio.errors import ConfigError
+
 
 def fsync_dir(path: Path) -> None:
     """Make a rename in ``path`` durable (best effort where directories cannot be opened)."""
@@ -41,3 +43,18 @@ def atomic_write_bytes(path: Path, write) -> None:
             pass
         raise
     fsync_dir(path.parent)
+
+
+def check_directory_path(path: Path, *, option: str, what: str) -> None:
+    """Refuse an output directory ``path`` that is, or lies under, a regular file.
+
+    Args:
+        option: the option that named it (``--out``), for the message.
+        what: what the directory is for, e.g. "a dataset directory (it is created if missing)".
+    """
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"{option} {path}: {p} is a file, not a directory; give {what}")
+            return

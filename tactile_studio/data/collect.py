@@ -37,6 +37,7 @@ from tactile_studio.data.episodes import (
 )
 from tactile_studio.data.resets import ResetHook, default_reset
 from tactile_studio.errors import ConfigError, RecordingError
+from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
 from tactile_studio.rig.base import lift
 from tactile_studio.rig.contact import DepthBand, guarded_stage, in_contact, press_to_contact
@@ -251,15 +252,6 @@ def _set_aside_corrupt(root: Path, indices: list[int], meta: DatasetMeta, *, ful
     return lines
 
 
-def _check_out_dir(root: Path) -> None:
-    for p in (root, *root.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise ConfigError(f"--out {root}: {p} is a file, not a directory; give a dataset directory "
-                                  "(it is created if missing)")
-            return
-
-
 def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: DatasetMeta, queue, cancel,
             parent_pid: int) -> None:
     try:
@@ -308,7 +300,7 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
     cancel = cancel or threading.Event()
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
-    _check_out_dir(root)
+    check_directory_path(root, option="--out", what="a dataset directory (it is created if missing)")
     with open_rig(rig_spec, seed=cfg.seed) as rig:
         cfg = cfg.for_task(rig.task)
         meta = _meta_for(rig, cfg)

@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 
 from tactile_studio.data.dataset import TrainingWindows
 from tactile_studio.errors import ConfigError, RecordingError
+from tactile_studio.fileio import check_directory_path
 from tactile_studio.model.checkpoint import read_checkpoint, save_checkpoint
 from tactile_studio.model.predictor import TactilePredictor, config_for
 
@@ -132,15 +133,6 @@ def validate(model: TactilePredictor, loader, device, batches: int) -> float:
     return float(np.mean(losses)) if losses else float("nan")
 
 
-def _check_out_dir(out_dir: Path) -> None:
-    for p in (out_dir, *out_dir.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise ConfigError(f"--out {out_dir}: {p} is a file, not a directory; give a model directory "
-                                  "(it is created if missing; the checkpoint is written to OUT/model.pt)")
-            return
-
-
 def _training_state(payload: dict, path: Path) -> dict:
     """The checkpoint's training state, checked: what ``--resume`` needs to continue."""
     state = payload.get("training")
@@ -185,7 +177,8 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
     torch.manual_seed(cfg.seed + rank)
     out_dir = Path(out_dir)
     ckpt_path = out_dir / "model.pt"
-    _check_out_dir(out_dir)
+    check_directory_path(out_dir, option="--out", what="a model directory (it is created if missing; the "
+                         "checkpoint is written to OUT/model.pt)")
     payload = state = None
     if resume:  # before reading the dataset: a checkpoint that cannot be resumed fails at once
         if not ckpt_path.exists():
