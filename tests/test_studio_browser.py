@@ -15,7 +15,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import threading
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ if not Path(CHROMIUM).exists():
 
 from tactile_studio.data.episodes import EpisodeStore  # noqa: E402
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
+from tests.support import free_port, wait_until  # noqa: E402
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 EVIL_HOST = "evil.example"  # a site the user happens to visit; resolved to this machine (DNS rebinding)
@@ -36,22 +36,6 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  f"--host-resolver-rules=MAP {EVIL_HOST} 127.0.0.1"]
 WAIT_MS = 30_000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate, timeout_s: float = 30.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture(scope="module")

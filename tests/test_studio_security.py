@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import http.client
 import logging
-import socket
 import time
 
 import msgspec
@@ -27,23 +26,9 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.studio import app as studio_app
 from tactile_studio.studio.app import Studio, StudioConfig, check_port_free
 from tactile_studio.studio.origin import OriginPolicy, ServeHook, check_allowed_origin, parse_origin
+from tests.support import free_port, wait_until
 
 EVIL = "http://evil.example"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate, timeout_s: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 class ScriptedClient:
