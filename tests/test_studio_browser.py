@@ -14,27 +14,20 @@ import http.server
 import json
 import os
 import re
-import shutil
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-if not Path(CHROMIUM).exists():
-    pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
-
 from tactile_studio.data.episodes import EpisodeStore  # noqa: E402
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
+from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
 from tests.support import free_port, wait_until  # noqa: E402
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
 EVIL_HOST = "evil.example"  # a site the user happens to visit; resolved to this machine (DNS rebinding)
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 f"--host-resolver-rules=MAP {EVIL_HOST} 127.0.0.1"]
+EVIL_HOST_ARGS = (f"--host-resolver-rules=MAP {EVIL_HOST} 127.0.0.1",)
 WAIT_MS = 30_000
 
 
@@ -48,15 +41,8 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio, tmp_path_factory):
-    with playwright_api.sync_playwright() as p:
-        context = p.chromium.launch_persistent_context(
-            str(tmp_path_factory.mktemp("chromium-profile")), executable_path=CHROMIUM, headless=True,
-            args=CHROMIUM_ARGS, viewport={"width": 1400, "height": 900})
-        pg = context.pages[0] if context.pages else context.new_page()
-        pg.set_default_timeout(WAIT_MS)
-        pg.goto(studio.url)
-        yield pg
-        context.close()
+    with chromium_context(tmp_path_factory.mktemp("chromium-profile"), EVIL_HOST_ARGS) as context:
+        yield studio_page(context, studio.url, WAIT_MS)
 
 
 def readout(page) -> tuple[float, float, float]:

@@ -21,7 +21,7 @@ from tactile_studio.studio.jobs import Job, JobBusyError, JobRunner, format_eta,
 from tactile_studio.studio.jog import format_position
 from tactile_studio.studio.review import episode_strip, list_entries
 from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
-from tactile_studio.studio.strips import as_rgb_uint8, film_strip, frames_grid
+from tactile_studio.studio.strips import as_rgb_uint8, film_strip, frames_grid, thinned
 
 NATIVE = (240, 320)
 
@@ -102,6 +102,14 @@ def test_film_strip_and_grid():
     assert grid.shape == (3 * 48 + 2 * 2, 4 * 64 + 3 * 2, 3)
     assert as_rgb_uint8(np.ones((3, 4, 5))).shape == (4, 5, 3)
     assert as_rgb_uint8(np.ones((4, 5, 3))).max() == 255
+
+
+def test_a_plan_is_thinned_to_at_most_n_frames_keeping_the_last():
+    plan = [f"t+{k}" for k in range(1, 16)]
+    assert thinned(plan, 3) == (["t+5", "t+10", "t+15"], [5, 10, 15])
+    assert thinned(plan[:7], 3) == (["t+3", "t+6", "t+7"], [3, 6, 7])  # the last frame is always shown
+    assert thinned(plan[:2], 6) == (["t+1", "t+2"], [1, 2])
+    assert thinned([], 3) == ([], [])
 
 
 # -- job runner ------------------------------------------------------------------------------------
@@ -225,8 +233,10 @@ def test_mpc_job_runs_on_the_rig_and_writes_a_run_review_reads(pressed_rig, tmp_
     assert set(owners) == {job.name} and lock.owner is None  # jogs were refused while it ran
     steps = [r for r in reports if r.get("text", "").startswith("step ")]
     assert len(steps) == 2 and all(r["strip"].dtype == np.uint8 for r in steps)
-    # step 0 sends the zero action (no plan); step 1 shows goal | now | plan frames, over the real frames
-    assert steps[1]["strip"].shape[1] > steps[0]["strip"].shape[1]
+    # step 0 sends the zero action (no plan); step 1 shows goal | now | difference, the plan's frames below,
+    # then the real frames: one row more, in rows of three readable tiles
+    assert steps[1]["strip"].shape[0] > steps[0]["strip"].shape[0]
+    assert steps[1]["strip"].shape[1] == steps[0]["strip"].shape[1] < 3 * 64 * 4 + 40
     assert status.result["run"].endswith("mpc-1") and status.result["steps"] == 2
     record = read_run(tmp_path / "runs" / "mpc-1")
     assert record.controller == "mpc" and record.steps == 2 and not record.info["cancelled"]
@@ -333,7 +343,7 @@ def test_training_job_trains_and_reports_a_loss_curve(tmp_path):
     result = job.run(reports.append, threading.Event())
     assert (tmp_path / "model" / "model.pt").exists() and result["steps"] == 4
     assert (tmp_path / "model" / "strip.png").exists() and (tmp_path / "model" / "eval.json").exists()
-    assert reports[-1]["fraction"] == 1.0 and reports[-1]["plot"]["x"]
+    assert reports[-1]["fraction"] == 1.0 and reports[-1]["curves"]["series"][1]["x"]
 
 
 def test_formatting():
@@ -721,3 +731,159 @@ def test_a_rig_that_fails_to_reopen_after_lending_is_a_fault_not_lent_forever(tm
         assert state.rig is not None and state.fault is None and state.sample().stage_state == "idle"
     finally:
         state.close()
+
+
+# -- issue 12: goals by task, uploads, the goal view, readable strips -----------------------------
+def test_goals_are_offered_by_the_rigs_task(tmp_path):
+    from tactile_studio.studio.goals import offered_goals, truth_from_sidecar
+
+    store = GoalStore(tmp_path)
+    store.save(frame(0), name="b", rig="sim:ball", truth={"centroid_mm": [1.0, 2.0]})
+    store.save(frame(1), name="s", rig="sim:stick")
+    store.save(frame(2), name="any", rig="rig.toml")  # hardware, task not recorded: offered everywhere
+    old = tmp_path / "old.json"  # a sidecar written before "task" existed: its sim:* rig says it
+    store.save(frame(3), name="old", rig="sim:die")
+    old.write_text(json.dumps({k: v for k, v in json.loads(old.read_text()).items() if k != "task"}))
+    goals = {g.name: g for g in store.list()}
+    assert goals["b"].task == "ball" and goals["s"].task == "stick" and goals["any"].task is None
+    assert goals["old"].task == "die"
+    mine, others = offered_goals(store.list(), "stick")
+    assert sorted(g.name for g in mine) == ["any", "s"] and sorted(g.name for g in others) == ["b", "old"]
+    assert len(offered_goals(store.list(), None)[0]) == 4
+    # a hand-edited truth keeps only its well-formed fields
+    assert truth_from_sidecar({"centroid_mm": [1, "x"], "die_top_face": True, "force_n": 2})["centroid_mm"] is None
+    assert truth_from_sidecar([1, 2]) is None and truth_from_sidecar({"die_top_face": 7})["die_top_face"] == 7
+
+
+def test_the_goals_panel_hides_other_tasks_goals(tmp_path):
+    ws = tmp_path / "ws"
+    store = GoalStore(ws / "goals")
+    store.save(frame(0), name="ball-goal", rig="sim:ball")
+    store.save(frame(1), name="stick-goal", rig="sim:stick")
+    with Studio(StudioConfig(rig="sim:stick", port=0, workspace=ws)) as studio:
+        panel = studio.panels["goals"]
+        assert panel.active.options == ("stick-goal",) and studio.state.active_goal == "stick-goal"
+        assert "1 goal(s) of other tasks hidden (ball: 1)" in panel.summary.content
+        assert job_defs.model_choices(ws / "models", task="stick") == ["bundled"]
+
+
+def test_uploads_are_checked_previewed_and_a_goal_only_when_accepted(tmp_path):
+    from tactile_studio.studio.uploads import inspect_upload
+
+    rig = open_rig("sim:ball")
+    try:
+        background = rig.sensor.background()
+        like = rig.sensor.read()
+    finally:
+        rig.close()
+    stages = []
+    ok = inspect_upload(png_bytes(like), "frame.png", NATIVE, background, progress=lambda f, t: stages.append(t))
+    assert not ok.suspect and ok.frame.shape == (*NATIVE, 3) and stages[0].startswith("checking frame.png")
+    assert any("decoding frame.png: 320x240 px" in t for t in stages)
+    noise = inspect_upload(png_bytes(frame(7)), "noise.png", NATIVE, background)
+    assert noise.suspect and "may not be a tactile frame" in noise.notes[-1]
+    with pytest.raises(RecordingError, match="MB"):
+        inspect_upload(b"\x89PNG\r\n\x1a\n" + bytes(33 * 2**20), "huge.png", NATIVE, background)
+
+    ws = tmp_path / "ws"
+    with Studio(StudioConfig(port=0, workspace=ws)) as studio:
+        panel = studio.panels["goals"]
+
+        class File:
+            name, content = "noise.png", png_bytes(frame(7))
+
+        panel.upload._impl.value = File()  # as viser sets it before calling on_upload
+        panel._upload()
+        assert panel.pending is not None and panel.accept.visible and panel.preview.visible
+        assert studio.state.active_goal is None and not list((ws / "goals").glob("*.json"))  # not a goal yet
+        assert "warning" in panel.upload_md.content
+        panel._accept_upload()
+        assert studio.state.active_goal == "noise" and panel.pending is None and not panel.accept.visible
+        assert GoalStore(ws / "goals").get("noise").source == "upload"
+        # a file announced over the cap is refused before its bytes arrive
+        assert panel._transfer_started("big.png", 40 * 2**20) is False
+        assert "refused" in panel.upload_md.content
+
+
+def test_an_oversized_upload_is_dropped_when_the_browser_announces_it():
+    from types import SimpleNamespace
+
+    from viser import _messages
+
+    from tactile_studio.studio.uploads import watch_upload_starts
+
+    handlers = {}
+    gui = SimpleNamespace(_websock_interface=SimpleNamespace(register_handler=lambda cls, cb: handlers.setdefault(cls, cb)),
+                          _current_file_upload_states={"t1": {"filename": "a.png", "transferred_bytes": 512,
+                                                              "total_bytes": 1024}, "t2": {}})
+    button = SimpleNamespace(_impl=SimpleNamespace(uuid="btn"))
+    heard = []
+    watch_upload_starts(gui, button, lambda name, size: heard.append((name, size)) or size < 100,
+                        lambda name, done, total: heard.append((name, done, total)))
+    start = handlers[_messages.FileTransferStartUpload]
+    start("c", SimpleNamespace(source_component_uuid="btn", transfer_uuid="t2", filename="big.png", size_bytes=10**9))
+    assert "t2" not in gui._current_file_upload_states and heard == [("big.png", 10**9)]  # viser drops its parts
+    handlers[_messages.FileTransferPart]("c", SimpleNamespace(source_component_uuid="btn", transfer_uuid="t1"))
+    assert heard[-1] == ("a.png", 512, 1024)
+    start("c", SimpleNamespace(source_component_uuid="other", transfer_uuid="t1", filename="x", size_bytes=10**9))
+    assert "t1" in gui._current_file_upload_states  # another upload button's transfer is not ours
+
+
+def test_goal_distance_mse_and_centroid_mm():
+    from tactile_studio.studio.live import goal_distance, goal_view_image, sensor_mm_per_px
+
+    rig = open_rig("sim:ball")
+    try:
+        from tactile_studio.control.episode import RigSession, RunConfig
+
+        session = RigSession(rig, RunConfig())
+        session.start(np.random.default_rng(3))
+        background, goal = session.background, rig.sensor.read()
+        session.move(np.array([-2.0, 0.0, 0.0]))  # the ball rolls: its contact moves about 1 mm
+        now = rig.sensor.read()
+        mm_per_px = sensor_mm_per_px(rig)
+    finally:
+        rig.close()
+    assert mm_per_px == pytest.approx(0.1)
+    from tactile_studio.studio.live import contact_centroid_px
+
+    goal_c = contact_centroid_px(goal, background)
+    same, _ = goal_distance(goal, goal, background, goal_centroid_px=goal_c, mm_per_px=mm_per_px)
+    assert same.mse == 0.0 and same.centroid_mm == pytest.approx(0.0, abs=1e-9)
+    moved, now_c = goal_distance(goal, now, background, goal_centroid_px=goal_c, mm_per_px=mm_per_px)
+    assert moved.mse > 0 and 0.5 < moved.centroid_mm < 2.0 and "mm** apart" in moved.text("g")
+    unknown, _ = goal_distance(goal, now, background, goal_centroid_px=goal_c, mm_per_px=None)
+    assert unknown.centroid_mm is None and "mm/px is unknown" in unknown.text("g")
+    blank, _ = goal_distance(goal, background, background, goal_centroid_px=goal_c, mm_per_px=0.1)
+    assert blank.centroid_mm is None and "no contact now" in blank.text("g")
+    view = goal_view_image(goal, now, goal_c=goal_c, now_c=now_c, name="g")
+    assert view.shape[1] == 3 * NATIVE[1] + 16 and view.shape[0] > NATIVE[0]
+
+
+def test_strip_labels_grow_with_their_tiles():
+    from tactile_studio.studio.strips import PANEL_SCALE, label_bar, label_height, tile
+
+    assert label_height(128) == 14 and label_height(64 * PANEL_SCALE) >= 30
+    big = tile(frame(0), scale=PANEL_SCALE, label="pred 15")
+    assert big.shape == (48 * PANEL_SCALE + label_height(64 * PANEL_SCALE), 64 * PANEL_SCALE, 3)
+    # three across the ~360 px panel: a tile ~120 px wide, its label bar ~15 px high there
+    assert label_height(64 * PANEL_SCALE) * 120 / (64 * PANEL_SCALE) >= 14
+    # a long label shrinks a little, then is cut to its tile; it never spills over
+    bar = label_bar("2 mpc_plus 0.96 mm, success", 256)
+    assert bar.shape == (label_height(256), 256, 3) and (bar[:, -3:] == bar[0, 0]).all()
+
+
+def test_models_are_listed_by_their_task(tmp_path):
+    from tactile_studio.model.checkpoint import save_checkpoint
+    from tactile_studio.model.predictor import TactilePredictor, config_for
+
+    for name, task in (("ball-m", "ball"), ("stick-m", "stick")):
+        (tmp_path / name).mkdir()
+        model = TactilePredictor(config_for("tiny"), action_std_mm=(3.0, 3.0, 0.3), task=task)
+        save_checkpoint(tmp_path / name / "model.pt", model)
+    assert job_defs.model_choices(tmp_path) == ["bundled", "ball-m", "stick-m"]
+    assert job_defs.model_choices(tmp_path, task="stick") == ["bundled", "stick-m"]
+    with pytest.raises(ConfigError, match="trained on the ball task; this rig's task is stick"):
+        job_defs.resolve_mpc_model(tmp_path / "ball-m", "stick")
+    assert {e.option for e in list_entries(tmp_path / "d", tmp_path / "r", tmp_path)} == {
+        "model: ball-m · task ball", "model: stick-m · task stick"}

@@ -1,4 +1,9 @@
-"""``tactile-studio mpc``: drive the sensor toward a goal image and record the run."""
+"""``tactile-studio mpc``: drive the sensor toward a goal image and record the run.
+
+The planner's defaults are :class:`~tactile_studio.control.mpc.MPCConfig`'s (CEM) and
+:data:`~tactile_studio.control.MPC_PLUS` / ``MPC_PAPER`` (the additions), the same the
+studio's Run MPC form starts from; ``--help`` reads them from there.
+"""
 
 from __future__ import annotations
 
@@ -10,9 +15,25 @@ from pathlib import Path
 from tactile_studio.errors import ConfigError
 
 
+class _PlannerDefaults(argparse.HelpFormatter):
+    """Shows the planner's defaults (from the configs, not copied here) in ``--help``."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.dest in ("samples", "iterations"):
+            from tactile_studio.control.mpc import MPCConfig  # torch: only when help is printed
+
+            text = f"{text} (default {getattr(MPCConfig().cem, action.dest)})"
+        elif action.dest in ("refine_steps", "action_penalty"):
+            from tactile_studio.control import MPC_PAPER, MPC_PLUS
+
+            text = f"{text} (default: {MPC_PAPER[action.dest]:g} for mpc, {MPC_PLUS[action.dest]:g} for mpc_plus)"
+        return text.replace("%", "%%")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "mpc",
+        "mpc", formatter_class=_PlannerDefaults,
         help="run tactile MPC (or the centroid baseline) toward a goal image and record the run",
         description="Start the rig as data collection does (reset, press into the object), then let "
         "the controller act for --steps steps toward the goal image, and write a run directory "
@@ -27,14 +48,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "and offset correction, not in the paper), centroid (the paper's fixed-step baseline) or "
                    "centroid_p (proportional centroid controller, not in the paper)")
     p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
-    p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration (default 100)")
-    p.add_argument("--iterations", type=int, default=None, help="CEM iterations (default 3)")
+    p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration")
+    p.add_argument("--iterations", type=int, default=None, help="CEM iterations")
     p.add_argument("--refine-steps", type=int, default=None,
-                   help="polish CEM's best plans by this many Adam steps through the model (not in the paper; "
-                   "default: 0 for mpc, 20 for mpc_plus)")
+                   help="polish CEM's best plans by this many Adam steps through the model (not in the paper)")
     p.add_argument("--action-penalty", type=float, default=None,
-                   help="control-effort penalty on the plan's squared normalised actions (not in the paper; "
-                   "default: 0 for mpc, 1e-3 for mpc_plus)")
+                   help="control-effort penalty on the plan's squared normalised actions (not in the paper)")
     p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")

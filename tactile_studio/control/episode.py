@@ -121,15 +121,38 @@ def image_mse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean((x - y) ** 2))
 
 
+def centroid_l2_mm(goal_truth: dict | None, truth: dict | None) -> float | None:
+    """The distance (mm) between two true pressure centroids (:func:`truth_dict` entries);
+    None when either is unknown or shows no contact. The one formula behind every ``l2_mm``."""
+    g = None if not goal_truth else goal_truth.get("centroid_mm")
+    f = None if not truth else truth.get("centroid_mm")
+    if g is None or f is None:
+        return None
+    return float(np.linalg.norm(np.subtract(g, f)))
+
+
+def why_no_l2(goal_truth: dict | None, final_truth: dict | None) -> str | None:
+    """Why a run has no ``l2_mm`` (None when it has one): said in the run's metrics."""
+    if not goal_truth:
+        return "the goal has no ground truth (an uploaded image, or captured on hardware): compare the image MSE"
+    if not final_truth:
+        return "the rig has no ground truth (not a simulator): compare the image MSE"
+    if goal_truth.get("centroid_mm") is None:
+        return "the goal shows no contact"
+    if final_truth.get("centroid_mm") is None:
+        return "the final frame shows no contact"
+    return None
+
+
 def final_metrics(goal: np.ndarray, final: np.ndarray, goal_truth: dict | None, final_truth: dict | None) -> dict:
-    """l2_mm between the true pressure centroids (None when either shows no contact), the
-    final-image MSE, success (die: the goal face on top; None for other tasks) and, for the
-    stick, deflection_err_deg (the L2 between the goal's and the final stick deflections)."""
-    out: dict = {"mse": image_mse(goal, final), "l2_mm": None, "success": None}
+    """l2_mm between the true pressure centroids (None when either shows no contact, and then
+    ``l2_missing`` says why), the final-image MSE, success (die: the goal face on top; None
+    for other tasks) and, for the stick, deflection_err_deg (the L2 between the goal's and
+    the final stick deflections)."""
+    out: dict = {"mse": image_mse(goal, final), "l2_mm": centroid_l2_mm(goal_truth, final_truth), "success": None}
+    if out["l2_mm"] is None:
+        out["l2_missing"] = why_no_l2(goal_truth, final_truth)
     if goal_truth and final_truth:
-        g, f = goal_truth.get("centroid_mm"), final_truth.get("centroid_mm")
-        if g is not None and f is not None:
-            out["l2_mm"] = float(np.linalg.norm(np.subtract(g, f)))
         gd, fd = goal_truth.get("stick_deflection_deg"), final_truth.get("stick_deflection_deg")
         if gd is not None and fd is not None:  # what the stick task really asks for; images see it only partly
             out["deflection_err_deg"] = float(np.linalg.norm(np.subtract(gd, fd)))

@@ -9,7 +9,16 @@ The public scripting API::
         frame = rig.sensor.read()  # RGB uint8 (240, 320, 3)
 """
 
-from tactile_studio.rig.base import MODEL_SIZE, GroundTruth, Limits, Rig, Stage, TactileSensor, WatchedStage
+from tactile_studio.rig.base import (
+    MODEL_SIZE,
+    GroundTruth,
+    JoggingStage,
+    Limits,
+    Rig,
+    Stage,
+    TactileSensor,
+    WatchedStage,
+)
 from tactile_studio.rig.factory import SIM_SPECS, SIM_TASKS, open_rig
 from tactile_studio.rig.images import to_model_image
 
@@ -18,6 +27,7 @@ __all__ = [
     "SIM_SPECS",
     "SIM_TASKS",
     "GroundTruth",
+    "JoggingStage",
     "Limits",
     "Rig",
     "Stage",

@@ -180,6 +180,39 @@ class WatchedStage(Protocol):
         ...
 
 
+@runtime_checkable
+class JoggingStage(Protocol):
+    """A stage that runs a continuous jog as one cancellable motion (optional, beside :class:`Stage`).
+
+    For the studio's hold-to-jog and "lower until contact": one motion toward a target at a
+    chosen feed, ended early by a check, never a train of short moves. GRBL: one ``$J=``
+    line, then the jog-cancel byte 0x85; the simulator: one trapezoidal move halted where
+    the carriage is.
+    """
+
+    @property
+    def max_feed_mm_min(self) -> float:
+        """The fastest feed a jog may ask for, mm/min (faster requests are capped to it)."""
+        ...
+
+    def jog_watched(self, x: float, y: float, z: float, *, feed_mm_min: float, stop_when: Callable[[], bool],
+                    every_mm: float = math.inf) -> bool:
+        """Jog toward (x, y, z) mm at ``feed_mm_min`` (capped to :attr:`max_feed_mm_min`),
+        calling ``stop_when()`` often (at least every ``every_mm`` of travel, where the stage
+        can check by distance, else every few tens of milliseconds at a feed low enough for
+        that spacing). When it returns True the jog is cancelled (the stage decelerates and
+        stays idle, not locked) and False is returned; True when it arrived. :meth:`Stage.stop`
+        from another thread halts it, locks the stage and raises StageAlarmError."""
+        ...
+
+
+def jog_feed(feed_mm_min, max_feed_mm_min: float) -> float:
+    """A jog's feed, mm/min: a positive finite number, capped to ``max_feed_mm_min``."""
+    if not _is_number(feed_mm_min) or not (math.isfinite(float(feed_mm_min)) and float(feed_mm_min) > 0):
+        raise StageLimitError(f"a jog feed must be a positive number of mm/min, got {feed_mm_min!r}; nothing moved")
+    return min(float(feed_mm_min), float(max_feed_mm_min))
+
+
 def lift(stage: Stage, z_mm: float | None = None, *, clearance_mm: float = 1.0) -> np.ndarray:
     """Move straight up, off the object: to ``z_mm`` (default: the top of the travel), and
     at least ``clearance_mm`` above where the stage is now, within the travel box.

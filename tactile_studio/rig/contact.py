@@ -1,7 +1,8 @@
 """Keeping in contact: the pieces data collection and controller runs share.
 
 The guard for a rig (force where it has a load cell, else image deviation), the contact
-test, pressing down until contact, and the depth band that follows the object's top.
+test, pressing down until contact (in steps, or as one slow probing descent), and the
+depth band that follows the object's top.
 Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` carry the settings
 (:class:`ContactSettings`), so both protocols behave the same way on the same rig.
 
@@ -87,6 +88,52 @@ def press_to_contact(stage: GuardedStage, touching: Callable[[], bool], cfg: Con
             raise RecordingError(f"no contact found down to z={here[2]:.2f} mm: is the object under the sensor?")
         stage.move_by(0.0, 0.0, -cfg.contact_step_mm)
     return float(stage.position_mm[2])
+
+
+def contact_test(rig: Rig, *, force_n: float, deviation_levels: float) -> Callable[[], bool]:
+    """The contact test as a callable: the load cell reads at least ``force_n`` where the rig
+    has one, else the image deviates at least ``deviation_levels`` from the background."""
+    if rig.force_n() is not None:
+        return lambda: (rig.force_n() or 0.0) >= force_n
+    background = rig.sensor.background()
+    return lambda: deviation(rig.sensor.read(), background) >= deviation_levels
+
+
+PROBE_RESOLUTION_MM = 0.05  # a probing descent checks for contact at least this often
+
+
+def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, feed_mm_min: float,
+                        cancel: Callable[[], bool] | None = None,
+                        resolution_mm: float = PROBE_RESOLUTION_MM) -> float | None:
+    """Probe: one slow, continuous descent under the guard until ``touching()``, then stop there.
+
+    The descent is a single jog toward the bottom of the travel (see
+    :meth:`GuardedStage.jog_watched`), checked at least every ``resolution_mm``.
+
+    Returns:
+        The z of contact, mm; None when the bottom of the travel was reached without contact
+        or ``cancel()`` ended the descent.
+
+    Raises:
+        ContactLimitError: the guard's limit came before ``touching()`` (a set force above
+            the guard's force limit, say); the stage has backed off.
+    """
+    if touching():
+        return float(stage.position_mm[2])
+    found: list[bool] = []
+
+    def stop_when() -> bool:
+        if cancel is not None and cancel():
+            return True
+        if touching():
+            found.append(True)
+            return True
+        return False
+
+    here = np.asarray(stage.position_mm, dtype=float)
+    stage.jog_watched(here[0], here[1], stage.limits.z_mm[0], feed_mm_min=feed_mm_min, stop_when=stop_when,
+                      every_mm=resolution_mm)
+    return float(stage.position_mm[2]) if found else None
 
 
 class DepthBand:

@@ -2,8 +2,10 @@
 
 One reader thread sorts everything GRBL sends (see :mod:`tactile_studio.rig.grbl_protocol`);
 callers send one command at a time and wait, always with a timeout. Moves are ``$J=`` jogs
-followed by ``?`` polling until the machine is ``Idle`` again. No target outside the
-configured travel box is ever written to the port.
+followed by ``?`` polling until the machine is ``Idle`` again; a continuous jog
+(:meth:`GrblStage.jog_watched`, the studio's hold-to-jog) is one ``$J=`` toward a target,
+ended by the jog-cancel byte 0x85. No target outside the configured travel box is ever
+written to the port.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,12 +31,15 @@ from tactile_studio.errors import (
     TactileStudioError,
 )
 from tactile_studio.rig import grbl_protocol as gp
-from tactile_studio.rig.base import Limits, finite_vector
+from tactile_studio.rig.base import Limits, finite_vector, jog_feed
 
 log = logging.getLogger(__name__)
 
 _BUSY_STATES = ("Run", "Jog", "Home")
 _INTERRUPTED_STATES = ("Hold", "Door", "Sleep", "Check")
+JOG_CHECK_S = 0.02  # a continuous jog calls its stop_when() this often (a release stops it within ~this)
+MAX_JOG_LINES_PER_S = 50.0  # a checked jog sends its $J= segments no faster than this (segments of >= 20 ms)
+FED_JOG_POLL_S = 0.05  # a checked jog asks for the status at least this often (GRBL answers '?' at once)
 
 
 def _positive(obj, name: str) -> None:
@@ -512,6 +518,142 @@ class GrblStage:
         with self._cv:
             self._cancel_seq += 1
         self._write(gp.JOG_CANCEL)
+
+    @property
+    def max_feed_mm_min(self) -> float:
+        """The slowest axis's max rate (``$110-$112``), mm/min; the configured feed where unreported."""
+        rates = [self._settings.get(110 + i) for i in range(3)]
+        known = [r for r in rates if r is not None and r > 0]
+        return min(known) if known else self.config.feed_mm_min
+
+    def _jog_speed_cap_mm_min(self, target, every_mm: float) -> float:
+        """The feed at which a jog checked every JOG_CHECK_S, then cancelled, stops within ``every_mm``."""
+        if not math.isfinite(every_mm):
+            return math.inf
+        here = self._position_now()
+        axes = [i for i in range(3) if abs(float(target[i]) - float(here[i])) > 1e-6] or [0, 1, 2]
+        accel = min(self._settings.get(120 + i, 10.0) for i in axes)  # mm/s^2; GRBL's default is 10
+        return 60.0 * gp.stopping_speed_mm_s(every_mm, accel_mm_s2=accel, check_s=JOG_CHECK_S)
+
+    def jog_watched(self, x: float, y: float, z: float, *, feed_mm_min: float, stop_when: Callable[[], bool],
+                    every_mm: float = math.inf) -> bool:
+        """A jog toward (x, y, z) mm in machine coordinates, cancelled (0x85) when
+        ``stop_when()`` says so; see :class:`~tactile_studio.rig.base.JoggingStage`.
+
+        ``stop_when()`` runs every JOG_CHECK_S; after a cancel the machine ramps down at its
+        ``$12x``. Without ``every_mm`` (a hold-to-jog) the jog is one ``$J=`` line. A checked
+        jog (finite ``every_mm``: the contact guard's descent, a probe) goes as short ``$J=``
+        segments (half ``every_mm``, or 20 ms of travel where that is longer) that GRBL's
+        planner blends into one motion, sent two ahead of where the machine should be (as
+        GRBL's jogging.md describes for joysticks): should this host stall, the machine stops
+        by itself two segments past the last check. Its feed is also capped so that a check
+        plus the ramp down stay within ``every_mm``.
+        Returns False after a cancel, the machine Idle again; True on arrival.
+        """
+        with self._cmd_lock:
+            with self._cv:
+                stop0 = self._stop_seq
+                self._moving = True
+            try:
+                feed = jog_feed(feed_mm_min, self.max_feed_mm_min)
+                target = self._limits.check(gp.round_mm(finite_vector((x, y, z), "target")))
+                cap = self._jog_speed_cap_mm_min(target, every_mm)
+                if cap < feed:
+                    log.info("jog feed %.0f mm/min capped to %.0f so a check and the ramp down stay within %.3g mm",
+                             feed, cap, every_mm)
+                    feed = max(1.0, cap)
+                self._check_can_move()
+                start = self._idle_position()
+                if np.max(np.abs(target - start)) < 5e-4:
+                    return True
+                segment_mm = max(every_mm / 2, feed / 60.0 / MAX_JOG_LINES_PER_S) if math.isfinite(every_mm) else math.inf
+                return self._watch_jog(start, target, stop_when=stop_when, feed_mm_min=feed, stop0=stop0,
+                                       segment_mm=segment_mm)
+            finally:
+                with self._cv:
+                    self._moving = False
+
+    def _watch_jog(self, start, target, *, stop_when: Callable[[], bool], feed_mm_min: float, stop0: int,
+                   segment_mm: float) -> bool:
+        cfg = self.config
+        path = target - start
+        length = float(np.linalg.norm(path))
+        n = max(1, math.ceil(length / segment_mm - 1e-9)) if math.isfinite(segment_mm) else 1
+        unit = path / length
+        speed = feed_mm_min / 60.0  # mm/s
+        timeout_s = 1.5 * gp.move_time_s(path, feed_mm_min=feed_mm_min, settings=self._settings) + cfg.motion_margin_s
+        # A fed jog polls often: where the machine really is bounds how far ahead segments go.
+        poll_s = cfg.poll_interval_s if n == 1 else min(cfg.poll_interval_s, FED_JOG_POLL_S)
+        t0 = time.monotonic()  # when the machine would have been at start, at the feed all along
+        deadline = t0 + timeout_s
+        known_mm, known_t = 0.0, t0  # progress along the path at the latest status report, and when
+        sent, next_poll = 0, 0.0
+        while True:
+            if stop_when():
+                if sent:
+                    self.cancel_jog()
+                    self._wait_idle_after_cancel(stop0)
+                return False
+            now = time.monotonic()
+            # where the machine should be: at the feed since t0, and no further than the feed
+            # since the latest report (it may have slowed or waited)
+            expected_mm = min((now - t0) * speed, known_mm + (now - known_t) * speed)
+            due = n if n == 1 else min(n, int(expected_mm * n / length) + 2)
+            while sent < due:  # keep the planner two segments ahead, never more
+                sent += 1
+                point = target if sent == n else start + path * (sent / n)
+                line = gp.jog_command(gp.round_mm(point), feed_mm_min=feed_mm_min, relative=False)
+                self._command(line, cfg.command_timeout_s)
+            if now >= next_poll:
+                next_poll = now + poll_s
+                status = self._status_during_jog(stop0)
+                with self._cv:
+                    if self._stop_seq != stop0:
+                        raise StageAlarmError(f"the jog was stopped by stop() and the stage is locked: {self._lock_reason}")
+                    if self._lock_reason:
+                        raise StageAlarmError(f"the jog ended in an alarm: {self._lock_reason}")
+                    known_mm, known_t = float(np.dot(self._position_now() - start, unit)), time.monotonic()
+                if status.state == "Idle":
+                    if sent == n:
+                        return True
+                    # this host fell behind and the machine waited at the last segment: go on from there
+                    t0, deadline = known_t - known_mm / speed, now + timeout_s
+                elif status.state in _INTERRUPTED_STATES:
+                    self.stop()
+                    raise StageAlarmError(f"the machine went to {status.state} during the jog; stopped and locked")
+                if now > deadline:
+                    self.cancel_jog()
+                    raise DeviceTimeoutError(f"the jog to {target} did not finish in time; jog cancelled")
+            with self._cv:
+                self._cv.wait_for(lambda: self._stop_seq != stop0 or self._fault, JOG_CHECK_S)
+                if self._fault:
+                    raise DeviceNotConnectedError(self._fault)
+                if self._stop_seq != stop0:
+                    raise StageAlarmError(f"the jog was stopped by stop() and the stage is locked: {self._lock_reason}")
+
+    def _status_during_jog(self, stop0: int) -> gp.StatusReport:
+        """A status report; a timeout while stop() resets the board is that stop, not a timeout."""
+        try:
+            return self._query_status(self.config.command_timeout_s)
+        except DeviceTimeoutError:
+            if self._stop_seq == stop0:
+                raise
+            raise StageAlarmError(f"the jog was stopped by stop() and the stage is locked: {self._lock_reason}") from None
+
+    def _wait_idle_after_cancel(self, stop0: int) -> None:
+        """After 0x85: poll until GRBL has ramped down and reports Idle."""
+        cfg = self.config
+        deadline = time.monotonic() + cfg.stop_timeout_s + cfg.motion_margin_s
+        while True:
+            status = self._status_during_jog(stop0)
+            with self._cv:
+                if self._stop_seq != stop0 or self._lock_reason:
+                    raise StageAlarmError(f"the jog was stopped and the stage is locked: {self._lock_reason}")
+            if status.state == "Idle":
+                return
+            if time.monotonic() > deadline:
+                raise DeviceTimeoutError(f"GRBL did not come to Idle after a jog cancel (it reports {status.state})")
+            time.sleep(min(0.02, cfg.poll_interval_s))
 
     def stop(self) -> None:
         """Emergency stop: feed hold, soft reset, then locked until :meth:`unlock`. Never raises."""

@@ -281,6 +281,13 @@ def step_time_s(distance_mm: float, *, feed_mm_min: float, max_rate_mm_min: floa
     return 2.0 * math.sqrt(distance / accel_mm_s2)
 
 
+def stopping_speed_mm_s(distance_mm: float, *, accel_mm_s2: float, check_s: float) -> float:
+    """The speed from which a jog, checked every ``check_s`` and then cancelled (0x85, a ramp
+    down at ``accel_mm_s2``), stops within ``distance_mm``: v*dt + v^2/(2a) = distance."""
+    a, dt = accel_mm_s2, check_s
+    return a * (math.sqrt(dt * dt + 2.0 * distance_mm / a) - dt)
+
+
 def rate_warnings(settings: dict[int, float], feed_mm_min: float) -> list[str]:
     """Axes whose ``$11x`` max rate and ``$12x`` acceleration cannot do the paper's step in time."""
     warnings = []

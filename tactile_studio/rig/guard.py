@@ -17,7 +17,9 @@ onto an edge under a sideways drag rises into the gel).
 
 :meth:`GuardedStage.move_to` then raises :class:`~tactile_studio.errors.ContactLimitError`;
 :meth:`GuardedStage.move_to_holding_depth` (data collection and controller runs) instead
-carries on sideways at the relieved height, so an episode goes on.
+carries on sideways at the relieved height, so an episode goes on. A continuous jog
+(:meth:`GuardedStage.jog_watched`, the studio's hold-to-jog and "lower until contact") keeps
+the same checks during its one motion on a :class:`~tactile_studio.rig.base.JoggingStage`.
 
 The guard is written against the :class:`~tactile_studio.rig.base.Stage` and
 :class:`~tactile_studio.rig.base.TactileSensor` protocols only, so it wraps any stage.
@@ -33,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.errors import ConfigError, ContactLimitError
-from tactile_studio.rig.base import Limits, Stage, TactileSensor, WatchedStage, finite_vector
+from tactile_studio.rig.base import JoggingStage, Limits, Stage, TactileSensor, WatchedStage, finite_vector
 from tactile_studio.rig.images import to_model_image
 
 log = logging.getLogger(__name__)
@@ -46,6 +48,7 @@ MAX_HOLDING_TRIES = 8  # stop-relieve-continue rounds of one move_to_holding_dep
 # During a watched move a check is one load-cell reading, so the guard checks this many
 # times per sub-step: the force then passes the limit by a fortieth of it, not a quarter.
 WATCH_CHECKS_PER_SUBSTEP = 10
+FALLBACK_MAX_FEED_MM_MIN = 1000.0  # max_feed_mm_min of a wrapped stage that does not say
 
 
 def _positive(name: str, value, *, upper: float = math.inf, none_ok: bool = False) -> None:
@@ -211,8 +214,11 @@ class GuardedStage:
         """
         target = self.limits.check((x, y, z))
         stop = self._guarded_move(target)
-        if stop is None:
-            return
+        if stop is not None:
+            self._raise_stop(stop, target)
+
+    def _raise_stop(self, stop: _Stop, target: np.ndarray) -> None:
+        """Back off after the force limit, then raise ContactLimitError saying why and where."""
         relieved = self._relieve() if stop.by_force else None
         pos = self.stage.position_mm
         after = (f"; backed off to z={pos[2]:.3f} mm ({relieved:.2f} N)" if relieved is not None
@@ -249,6 +255,73 @@ class GuardedStage:
         delta = finite_vector((dx, dy, dz), "move")
         target = self.limits.target_for(self.stage.position_mm, delta)
         self.move_to(*target)
+
+    @property
+    def max_feed_mm_min(self) -> float:
+        """The wrapped stage's fastest jog feed, mm/min."""
+        return float(getattr(self.stage, "max_feed_mm_min", FALLBACK_MAX_FEED_MM_MIN))
+
+    def jog_watched(self, x: float, y: float, z: float, *, feed_mm_min: float, stop_when: Callable[[], bool],
+                    every_mm: float = math.inf) -> bool:
+        """One continuous jog toward (x, y, z) mm under the guard (the studio's hold-to-jog and probing).
+
+        On a :class:`~tactile_studio.rig.base.JoggingStage` the guard's checks join
+        ``stop_when()`` (the caller's: a released button, a contact test) during the one
+        motion, at the spacing :meth:`move_to` uses; any other stage moves in guarded
+        sub-steps with ``stop_when()`` between them. Returns True when it arrived, False
+        when ``stop_when()`` ended it.
+
+        Raises:
+            ContactLimitError: a limit stopped the jog, as in :meth:`move_to` (after the
+                force limit the stage has backed off straight up).
+        """
+        target = self.limits.check((x, y, z))
+        start = np.asarray(self.stage.position_mm, dtype=float)
+        delta = target - start
+        downward = delta[2] < -DOWNWARD_TOLERANCE_MM
+        straight_up = not downward and math.hypot(delta[0], delta[1]) <= DOWNWARD_TOLERANCE_MM
+        watch_force = self.watches_force and not straight_up
+        # As in a watched move: with a force the image is a second opinion before the motion;
+        # without one, the image is watched during the descent.
+        watch_image = downward and not self.watches_force
+        stop = (self._force_stop() if watch_force else None) or (self._image_stop() if downward else None)
+        if stop is not None:
+            self._raise_stop(stop, target)  # nothing moved
+        if not isinstance(self.stage, JoggingStage):
+            return self._stepped_jog(target, start, stop_when)
+        step = self.config.substep_mm
+        spacing = step / WATCH_CHECKS_PER_SUBSTEP if watch_force else (step if watch_image else math.inf)
+        seen: list[_Stop] = []
+
+        def check() -> bool:
+            if stop_when():
+                return True
+            found = (self._force_stop() if watch_force else None) or (self._image_stop() if watch_image else None)
+            if found is not None:
+                seen.append(found)
+            return found is not None
+
+        arrived = self.stage.jog_watched(*target, feed_mm_min=feed_mm_min, stop_when=check,
+                                         every_mm=min(every_mm, spacing))
+        if not seen and watch_force:
+            found = self._force_stop()  # on arrival or release, so a jog never ends above the limit
+            if found is not None:
+                seen.append(found)
+        if seen:
+            self._raise_stop(seen[-1], target)
+        return arrived
+
+    def _stepped_jog(self, target: np.ndarray, start: np.ndarray, stop_when: Callable[[], bool]) -> bool:
+        """A jog on a stage that cannot jog: guarded sub-steps, ``stop_when()`` between them."""
+        delta = target - start
+        n = max(1, math.ceil(float(np.linalg.norm(delta)) / self.config.substep_mm - 1e-9))
+        for i in range(1, n + 1):
+            if stop_when():
+                return False
+            stop = self._guarded_move(start + delta * (i / n))
+            if stop is not None:
+                self._raise_stop(stop, target)
+        return True
 
     # ----------------------------------------------------------------- the guarded motion
     def _guarded_move(self, target: np.ndarray) -> _Stop | None:

@@ -193,9 +193,11 @@ class Studio:
         # scrolls STOP out of sight; the tabs (right) may scroll freely.
         gui.main_panel.dock_right()
         live_panel = gui.add_panel()
+        stage = Stage3D(server.scene, state, server.initial_camera)
         with live_panel.add_tab("Live", "camera"):
             jog.build_stop_bar(gui)
-            live = LivePanel(gui, state.native_size)
+            live = LivePanel(gui, state.native_size, state=state)
+            stage.add_pause_switch(gui)
         live_panel.dock_left()
         live_panel.set_width(360)
         tabs = gui.add_tab_group()
@@ -207,7 +209,6 @@ class Studio:
             jobs = JobsPanel(gui, state, runner)
         with tabs.add_tab("Review", "movie"):
             review = ReviewPanel(gui, state)
-        stage = Stage3D(server.scene, state, server.initial_camera)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
 
     def _notify_all(self, title: str, body: str, level: str) -> None:
@@ -233,9 +234,12 @@ class Studio:
                 continue
             try:
                 sample = self.state.sample(with_truth=self.frames_rendered % TRUTH_EVERY == 0)
-                live.update(sample)
-                jog.update(sample)
-                stage.update(sample)
+                # One frame's updates travel as one message batch: the browser applies them in
+                # one go, where separate batches cost it one React commit each
+                with self.server.atomic():
+                    live.update(sample)
+                    jog.update(sample)
+                    stage.update(sample)
                 self.frames_rendered += 1
                 failures = 0
             except Exception as exc:  # a camera hiccup must not end the live view

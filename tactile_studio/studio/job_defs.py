@@ -11,7 +11,8 @@ key             meaning
 ``text``        one status line
 ``eta_s``       seconds left, or None
 ``strip``       optional RGB uint8 image: the live film strip (MPC)
-``plot``        optional ``{"title", "x", "y"}``: a live curve (loss, cost per step)
+``plot``        optional ``{"title", "x", "y"}``: a live curve (cost per step)
+``curves``      optional ``{"title", "log_y", "series": [{"label", "x", "y", "markers"}]}`` (training loss)
 ==============  ============================================================
 
 The jobs: collection, training, MPC and the centroid baseline.
@@ -27,6 +28,7 @@ import secrets
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -71,48 +73,111 @@ def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int =
                kind="collect")
 
 
-def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int, config: str = "fast") -> Job:
+def train_verdict(report: dict) -> str:
+    """One plain sentence on a trained model against copying the last frame, from ``eval.json``'s report."""
+    mse, copy = report["per_step_mse"], report["per_step_copy_last"]
+    n, ratio = len(mse), float(report["ratio_last_step"])
+    if not math.isfinite(ratio):
+        return f"no comparison with copy-last-frame: copying the last frame is exact at step {n} on these episodes"
+    figures = f"held-out MSE at step {n} is {ratio:.2f}x copy-last ({mse[-1]:.2e} vs {copy[-1]:.2e})"
+    if ratio < 1.0:
+        return f"beats copy-last-frame: {figures}"
+    return f"does not beat copy-last-frame: {figures}; train longer, or on more episodes"
+
+
+def make_train_job(dataset_dir: Path, model_dir: Path, *, steps: int | None = None, config: str | None = None,
+                   resume: bool = False) -> Job:
     """Training the action-conditioned predictor on one dataset into ``model_dir``.
 
     Calls :func:`tactile_studio.model.train.train`, the function behind ``tactile-studio
-    train``; resumes when ``model_dir`` already holds a checkpoint. Training does not touch
-    the stage, so it may run while someone jogs.
+    train``, with its :class:`~tactile_studio.model.train.TrainConfig` defaults for what is
+    not given. Training does not touch the stage, so it may run while someone jogs.
+
+    Progress: ``curves`` from the first report on (every 10 steps: the training loss, the
+    mean of the last 10 steps; at each validation: the held-out loss), then, at the end,
+    a verdict against copying the last frame (:func:`train_verdict`, also the result's
+    ``verdict``). A cancelled run keeps its checkpoint and skips the evaluation.
+
+    Args:
+        dataset_dir: made by collection.
+        model_dir: ``recordings/models/<name>``; refused when it exists, unless ``resume``.
+        steps: total optimizer steps (a resume continues to this many); None: TrainConfig's.
+        config: the predictor, ``fast`` or ``paper`` (or ``tiny``, tests); None: TrainConfig's.
+        resume: continue the checkpoint in ``model_dir`` (same config and dataset).
+
+    Raises:
+        ConfigError: ``model_dir`` exists and ``resume`` is off, or there is nothing to resume.
     """
     from tactile_studio.model.evaluate import write_report
     from tactile_studio.model.train import TrainConfig, TrainProgress, train
 
-    cfg = TrainConfig(config=config, steps=steps, val_every=max(1, min(250, steps // 4)))
-    model_dir = Path(model_dir)
+    defaults = TrainConfig()
+    steps = defaults.steps if steps is None else int(steps)
+    config = config or defaults.config
+    # validate at least ~10 times in a short run, so the held-out curve has points; 250 (the CLI's) in a long one
+    cfg = TrainConfig(config=config, steps=steps, val_every=max(1, min(defaults.val_every, steps // 10)))
+    model_dir, dataset_dir = Path(model_dir), Path(dataset_dir)
+    name = model_dir.name
+    if resume and not (model_dir / "model.pt").is_file():
+        raise ConfigError(f"nothing to resume: models/{name} holds no model.pt; untick Resume to train a new model")
+    if not resume and model_dir.exists():
+        raise ConfigError(f"models/{name} already exists: tick Resume to continue it, or give another model name")
 
     def run(progress: Callable[[dict], None], cancel) -> dict:
+        train_x: list[int] = []
+        train_y: list[float] = []
+
+        def curves(history) -> dict:
+            earlier = [(h[0], h[1]) for h in history if not train_x or h[0] < train_x[0]]  # a resumed run's past
+            return {"title": f"loss ({config} on {dataset_dir.name})", "log_y": True, "series": [
+                {"label": "training", "x": [h[0] for h in earlier] + train_x,
+                 "y": [h[1] for h in earlier] + train_y},
+                {"label": "validation (held out)", "x": [h[0] for h in history], "y": [h[2] for h in history],
+                 "markers": True}]}
+
         def on_progress(p: TrainProgress) -> None:
-            val = f", validation {p.val_loss:.5f}" if p.val_loss is not None else ""
+            train_x.append(p.step)
+            train_y.append(p.loss)
+            last_val = f", validation {p.history[-1][2]:.2e} (step {p.history[-1][0]})" if p.history else ""
             progress({"fraction": p.step / p.steps, "eta_s": p.eta_s,
-                      "text": f"step {p.step}/{p.steps}, loss {p.loss:.5f}{val}",
-                      "plot": {"title": "validation loss", "x": [h[0] for h in p.history],
-                               "y": [h[2] for h in p.history]}})
+                      "text": f"step {p.step}/{p.steps}, loss {p.loss:.2e}{last_val}", "curves": curves(p.history)})
 
-        final = train(Path(dataset_dir), model_dir, cfg, resume=(model_dir / "model.pt").exists(),
-                      progress=on_progress, cancel=cancel)
-        progress({"fraction": 1.0, "text": "evaluating on held-out episodes", "eta_s": None,
-                  "plot": {"title": "validation loss", "x": [h[0] for h in final.history],
-                           "y": [h[2] for h in final.history]}})
-        write_report(model_dir, Path(dataset_dir), final)  # eval.json + strip.png for the Review panel
-        return {"model": str(model_dir), "steps": final.step, "val_loss": final.val_loss,
-                "elapsed_s": final.elapsed_s}
+        progress({"fraction": 0.0, "eta_s": None, "curves": curves([]),
+                  "text": f"reading {dataset_dir.name} and building the {config} model"})
+        with _torch_threads_for_planning():  # 1 thread on 2 cores: 2 made 10 tiny steps 11x slower here
+            final = train(dataset_dir, model_dir, cfg, resume=resume, progress=on_progress, cancel=cancel)
+            result = {"model": str(model_dir), "steps": final.step, "val_loss": final.val_loss,
+                      "elapsed_s": final.elapsed_s, "verdict": None}
+            if cancel.is_set():
+                progress({"fraction": final.step / steps, "eta_s": None, "curves": curves(final.history),
+                          "text": f"stopped at step {final.step}; models/{name}/model.pt kept (Resume continues it)"})
+                return result
+            progress({"fraction": 1.0, "eta_s": None, "curves": curves(final.history),
+                      "text": f"step {final.step}/{steps}: evaluating on held-out episodes"})
+            report = write_report(model_dir, dataset_dir, final)  # eval.json + strip.png for the Review panel
+        result.update(verdict=train_verdict(report), ratio_last_step=report["ratio_last_step"])
+        progress({"fraction": 1.0, "eta_s": 0.0, "curves": curves(final.history),
+                  "text": f"models/{name}: {result['verdict']}"})
+        return result
 
-    return Job(name=f"train {config} on {Path(dataset_dir).name}", run=run, uses_hardware=False, kind="train")
+    return Job(name=f"train {config} on {dataset_dir.name} -> models/{name}", run=run, uses_hardware=False,
+               kind="train")
 
 
 BUNDLED = "bundled"  # the Jobs panel's model choice: the bundled model of the rig's task
-LIVE_COLS = 5  # tiles per row of the live strip (it is shown at the panel's width)
+LIVE_COLS = 3  # tiles per row of the live strip: ~120 px each at the panel's width, labels readable
 LIVE_ACTUAL_FRAMES = LIVE_COLS  # the real frames so far: the newest row of them
 
 
-def model_choices(models_dir: Path) -> list[str]:
-    """What the Jobs panel offers as the MPC model: ``bundled`` plus the trained model directories."""
+def model_choices(models_dir: Path, task: str | None = None) -> list[str]:
+    """What the Jobs panel offers as the MPC model: ``bundled`` plus the trained model directories;
+    with ``task``, only those trained on that task (or whose task is not recorded)."""
+    from tactile_studio.studio.workspace import model_task
+
     folder = Path(models_dir)
     trained = sorted(p.name for p in folder.iterdir() if (p / "model.pt").is_file()) if folder.is_dir() else []
+    if task is not None:
+        trained = [name for name in trained if model_task(folder / name) in (None, task)]
     return [BUNDLED, *trained]
 
 
@@ -133,9 +198,15 @@ def resolve_mpc_model(model, task: str | None) -> str | Path:
             raise ConfigError(f"the bundled {name} model is not shipped yet: train one (Jobs > Train model) "
                               "and choose it under Model, or run the centroid baseline")
         return name
+    from tactile_studio.studio.workspace import model_task
+
     path = resolve_model(Path(model))
     if not path.is_file():
         raise ConfigError(f"no model at {path}: train one first (Jobs > Train model)")
+    trained_on = model_task(path.parent)
+    if task is not None and trained_on is not None and trained_on != task:
+        raise ConfigError(f"{Path(model).name} was trained on the {trained_on} task; this rig's task is {task}: "
+                          f"choose a {task} model (or the bundled one)")
     return Path(model)
 
 
@@ -259,29 +330,94 @@ def _lift(rig) -> None:
             log.warning("could not lift the sensor after the run: %s", exc)
 
 
-def _run_toward_goal(rig, controller, goal, *, steps: int, run_dir: Path, seed: int, label: str,
+@dataclass(frozen=True)
+class RunGoal:
+    """A goal as a run takes it: the image, what the studio knows of it, and its ground truth."""
+
+    image: np.ndarray  # RGB uint8 (H, W, 3)
+    info: dict  # name, source, task, rig, time: the run's ``info["goal"]``
+    truth: dict | None  # the simulator's truth at capture (the goal's sidecar), None when unknown
+
+
+def load_run_goal(rig, goal_path: Path) -> RunGoal:
+    """The goal at ``goal_path`` with its sidecar (a studio goal), for a run on ``rig``.
+
+    Raises:
+        ConfigError: the goal belongs to another task than the rig's (a ball goal on the stick),
+            or the image cannot be a frame of this sensor.
+        RecordingError: the image is missing or refused.
+    """
+    from tactile_studio.errors import RecordingError
+    from tactile_studio.studio.goals import GoalStore
+
+    goal_path = Path(goal_path)
+    image = _load_goal(rig, goal_path)
+    try:
+        goal = GoalStore(goal_path.parent).get(goal_path.stem)
+    except RecordingError:  # not a studio goal's file name: a plain image, no sidecar
+        goal = None
+    if goal is None:
+        return RunGoal(image, {"name": goal_path.stem, "source": "file", "task": None, "rig": None, "time": None},
+                       None)
+    if goal.task is not None and rig.task is not None and goal.task != rig.task:
+        raise ConfigError(f"goal {goal.name!r} was made on {goal.rig or 'another rig'} (the {goal.task} task); "
+                          f"this rig is {rig.spec} (the {rig.task} task): choose a {rig.task} goal in the Goals tab")
+    info = {"name": goal.name, "source": goal.source, "task": goal.task, "rig": goal.rig, "time": goal.time}
+    return RunGoal(image, info, goal.truth)
+
+
+def _outcome_text(metrics: dict, goal_truth: dict | None) -> str:
+    """``, L2 0.12 mm, die face 7 (goal 7): success`` -- the task units of a finished run."""
+    text = ""
+    if metrics.get("l2_mm") is not None:
+        text += f", L2 {metrics['l2_mm']:.2f} mm"
+    else:
+        text += ", no L2 in mm (the goal has no ground truth)" if not goal_truth else ", no L2 in mm (no contact)"
+    if metrics.get("success") is not None:
+        face = (metrics.get("final_truth") or {}).get("die_top_face")
+        text += f", die face {face} (goal {goal_truth['die_top_face']}): {'success' if metrics['success'] else 'missed'}"
+    if metrics.get("deflection_err_deg") is not None:
+        text += f", stick deflection off by {metrics['deflection_err_deg']:.1f} deg"
+    return text
+
+
+def _run_toward_goal(rig, controller, goal: RunGoal, *, steps: int, run_dir: Path, seed: int, label: str,
                      progress: Callable[[dict], None], cancel: threading.Event, cost_title: str) -> dict:
-    """The body shared by the MPC and centroid jobs: run, report every step, write the run."""
+    """The body shared by the MPC and centroid jobs: run, report every step, write the run.
+
+    The goal's ground truth (captured on the simulator) goes to :func:`run_episode`, so the run
+    is scored in mm (and die success) by the benchmark's own :func:`final_metrics`.
+    """
     from tactile_studio.control.episode import RunConfig, run_episode, write_run
     from tactile_studio.rig import MODEL_SIZE, to_model_image
-    from tactile_studio.studio.strips import every, film_strip, frames_grid, vstack
+    from tactile_studio.studio.live import difference_view
+    from tactile_studio.studio.strips import PANEL_SCALE, frames_grid, hstack, thinned, tile, titled, vstack
+    from tactile_studio.studio.workspace import goal_digest
 
-    goal_small = to_model_image(goal, MODEL_SIZE)
+    goal_small = to_model_image(goal.image, MODEL_SIZE)
     actual: list[np.ndarray] = []  # model-size real frames, one per step (the frame each step saw)
     cost_x: list[int] = []
     cost_y: list[float] = []
     t0 = time.perf_counter()
+    scale = PANEL_SCALE
 
     def strip(current, predicted, now: str = "now") -> np.ndarray:
-        # goal | now | the plan's frames, thinned to fit one row (t+5, t+10, t+15 of 15)
-        shown, ahead = [], []
+        # rows of three: goal | now | difference; the plan thinned to three (t+5, t+10, t+15 of 15); the last real frames
+        small = to_model_image(current, MODEL_SIZE)
+        head = hstack([tile(goal_small, scale=scale, label="goal"), tile(small, scale=scale, label=now),
+                       tile(difference_view(small, goal_small), scale=scale, label="|now - goal| x4")], gap_px=8)
+        rows = [head]
         if predicted is not None and len(predicted):
-            shown, ahead = every(list(predicted), math.ceil(len(predicted) / (LIVE_COLS - 2)))
-        head = film_strip(goal_small, current, shown, scale=2, steps=ahead, current_label=now)
-        if not actual:
-            return head
-        recent = actual[-LIVE_ACTUAL_FRAMES:]
-        return vstack([head, frames_grid(recent, scale=2, cols=LIVE_COLS, first_index=len(actual) - len(recent))])
+            shown, ahead = thinned(list(predicted), LIVE_COLS)
+            rows += titled("the best plan's predicted frames", hstack(
+                [tile(p, scale=scale, label=f"plan t+{k}") for k, p in zip(ahead, shown, strict=True)], gap_px=8),
+                width=head.shape[1])
+        if actual:
+            recent = actual[-LIVE_ACTUAL_FRAMES:]
+            rows += titled("the last real frames", frames_grid(
+                recent, scale=scale, cols=LIVE_COLS, gap_px=8, first_index=len(actual) - len(recent)),
+                width=head.shape[1])
+        return vstack(rows, gap_px=8)
 
     def on_step(step: int, answer, frame) -> None:
         actual.append(to_model_image(frame, MODEL_SIZE))
@@ -303,26 +439,32 @@ def _run_toward_goal(rig, controller, goal, *, steps: int, run_dir: Path, seed: 
     proxy = _StopAwareRig(rig, cancel)
     marked = _LoopMarker(controller, proxy.stage)
     try:
-        record = run_episode(proxy, marked, goal, config=RunConfig(steps=steps), rng=np.random.default_rng([seed, 1]),
-                             progress=on_step, cancel=cancel)
+        record = run_episode(proxy, marked, goal.image, config=RunConfig(steps=steps),
+                             rng=np.random.default_rng([seed, 1]), goal_truth=goal.truth, progress=on_step,
+                             cancel=cancel)
     except _RunStopped:
         return {"run": None, "cancelled": True}
     if cancel.is_set():
         _lift(rig)
     record.info.update({"seed": seed, "studio": True, "cancelled": bool(record.info.get("cancelled")
-                                                                        or cancel.is_set())})
+                                                                        or cancel.is_set()),
+                        "goal": goal.info, "goal_digest": goal_digest(record.goal_model)})
+    if record.metrics.get("l2_mm") is None and goal.truth is None and goal.info.get("source") == "upload":
+        record.metrics["l2_missing"] = (f"goal {goal.info['name']!r} was uploaded: an uploaded image has no ground "
+                                        "truth, so this run reports the image MSE, not mm")
     run_dir = write_run(_free_run_dir(run_dir), record)
     final = record.arrays["frames"][-1]
     actual.append(final)
     mse = record.metrics.get("mse")
-    text = f"{record.steps} steps, final image MSE {mse:.5f}; wrote runs/{run_dir.name}"
+    text = (f"{record.steps} steps, final image MSE {mse:.5f}{_outcome_text(record.metrics, goal.truth)}; "
+            f"wrote runs/{run_dir.name}")
     info = {"fraction": record.steps / steps, "eta_s": 0.0, "text": text,
             "strip": strip(final, None, "final")}
     if len(cost_x) >= 2:
         info["plot"] = {"title": cost_title, "x": list(cost_x), "y": list(cost_y)}
     progress(info)
     return {"run": str(run_dir), "steps": record.steps, "mse": mse, "l2_mm": record.metrics.get("l2_mm"),
-            "cancelled": record.info["cancelled"]}
+            "success": record.metrics.get("success"), "goal": goal.info["name"], "cancelled": record.info["cancelled"]}
 
 
 @contextlib.contextmanager
@@ -385,7 +527,7 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
         raise ConfigError(f"steps, CEM samples, iterations and refinement steps must be >= 1, 2, 1, 0; "
                           f"got {steps}, {cem_samples}, {cem_iters}, {refine_steps}")
     spec = resolve_mpc_model(model, rig.task)
-    goal = _load_goal(rig, goal_path)
+    goal = load_run_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
     base = MPCConfig()
     config = base.overridden(refine_steps=int(refine_steps), action_penalty=float(action_penalty),
@@ -409,8 +551,8 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
     refined = (f" + {refine_steps} gradient steps" if refine_steps else "") + \
         (f", effort penalty {action_penalty:g}" if action_penalty else "") + \
         (", offset correction" if offset_correction else "")
-    return Job(name=f"MPC {steps} steps ({model_name}, CEM {cem_samples}x{cem_iters}{refined})", run=run,
-               uses_hardware=True, kind="mpc")
+    return Job(name=f"MPC {steps} steps toward {goal.info['name']} ({model_name}, CEM {cem_samples}x{cem_iters}"
+                    f"{refined})", run=run, uses_hardware=True, kind="mpc")
 
 
 def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: int | None = None) -> Job:
@@ -421,7 +563,7 @@ def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: 
     _check_rig(rig)
     if steps < 1:
         raise ConfigError(f"steps must be >= 1, got {steps}")
-    goal = _load_goal(rig, goal_path)
+    goal = load_run_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
 
     def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
@@ -429,4 +571,5 @@ def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: 
         return _run_toward_goal(rig, controller, goal, steps=steps, run_dir=run_dir, seed=seed, label="centroid",
                                 progress=progress, cancel=cancel, cost_title="centroid distance per step (px)")
 
-    return Job(name=f"centroid baseline {steps} steps", run=run, uses_hardware=True, kind="centroid")
+    return Job(name=f"centroid baseline {steps} steps toward {goal.info['name']}", run=run, uses_hardware=True,
+               kind="centroid")

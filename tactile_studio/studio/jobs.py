@@ -13,6 +13,12 @@ for its whole run, so jog clicks are refused meanwhile. However the job ends (re
 raises, is cancelled, loses a device) the lock is handed back and the status leaves
 ``running``; a job that borrowed the devices hands them back through
 :meth:`StudioState.lend_rig`, which reopens them or leaves the ``fault`` that Unlock retries.
+
+The panel's forms start from the CLI's defaults, read from the configs themselves:
+training from :class:`~tactile_studio.model.train.TrainConfig` (``tactile-studio train``),
+the planner's CEM from :class:`~tactile_studio.control.mpc.MPCConfig` (``tactile-studio
+mpc``) and its three additions from :data:`~tactile_studio.control.MPC_PLUS`. Live curves
+are pictures drawn by :mod:`tactile_studio.studio.curves`, at most every ``PLOT_EVERY_S``.
 """
 
 from __future__ import annotations
@@ -23,11 +29,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from datetime import datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tactile_studio.control import ACTION_PENALTY, OFFSET_CORRECTION, REFINE_STEPS
 from tactile_studio.errors import TactileStudioError
 from tactile_studio.rig import SIM_SPECS
 from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
@@ -35,6 +41,8 @@ from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioS
 log = logging.getLogger(__name__)
 
 RUNNING_STATES = ("running", "cancelling")
+TRAIN_CONFIGS = ("fast", "paper")  # the predictors offered (tiny is for tests)
+PLOT_EVERY_S = 0.5  # a live plot is redrawn at most this often (each redraw is a new picture for the browser)
 
 
 class JobBusyError(TactileStudioError, RuntimeError):
@@ -168,6 +176,40 @@ def format_eta(eta_s: float | None) -> str:
     return f"ETA {eta // 60}:{eta % 60:02d}" if eta >= 60 else f"ETA {eta} s"
 
 
+def check_name(kind: str, name: str) -> str:
+    """A dataset or model name as typed: one plain folder name (the goals' rule), never a path."""
+    from tactile_studio.studio.goals import NAME_RE
+
+    name = name.strip() if isinstance(name, str) else ""
+    if not NAME_RE.match(name):
+        raise TactileStudioError(f"{kind} name {name!r}: use 1-64 letters, digits, '-', '_' or '.', starting with "
+                                 "a letter or digit")
+    return name
+
+
+def goal_line(name: str | None) -> str:
+    """What the run folder says about the goal a run would head for."""
+    if name is None:
+        return "**Goal:** none active: capture or select one in the Goals tab"
+    return f"**Goal:** `{name}` (the active goal; change it in the Goals tab)"
+
+
+def curves_plot(curves: dict):
+    """The ``curves`` progress entry (see job_defs) drawn as a :class:`~tactile_studio.studio.curves.Plot`."""
+    from tactile_studio.studio.curves import Series, plot_curves
+
+    series = [Series(c.get("label", ""), c["x"], c["y"], markers=bool(c.get("markers"))) for c in curves["series"]]
+    return plot_curves(series, title=curves.get("title", ""), log_y=bool(curves.get("log_y")))
+
+
+def cost_plot(plot: dict):
+    """The ``plot`` progress entry (one curve per step, e.g. a run's cost) on a y axis from 0."""
+    from tactile_studio.studio.curves import Series, plot_curves
+
+    return plot_curves([Series("", plot["x"], plot["y"], markers=True)], title=plot.get("title", ""),
+                       y_from_zero=True)
+
+
 def status_line(status: JobStatus) -> str:
     """The one-line markdown the panel shows for a status."""
     if status.state == "idle":
@@ -181,7 +223,13 @@ def status_line(status: JobStatus) -> str:
 
 
 class JobsPanel:
-    """The Jobs tab: launch collection / training / MPC, watch progress, cancel."""
+    """The Jobs tab: launch collection / training / MPC, watch progress, cancel.
+
+    Training takes a dataset, ``fast`` or ``paper``, the steps and a model name (folder
+    ``models/<name>``, refused when it exists unless Resume is ticked), and shows the training
+    and held-out loss live, then the verdict against copying the last frame. The run folder
+    names the active goal the runs head for.
+    """
 
     def __init__(self, gui, state: StudioState, runner: JobRunner):
         from tactile_studio.studio import job_defs
@@ -198,12 +246,7 @@ class JobsPanel:
         with gui.add_folder("Film strip (live)"):
             self.strip_md = gui.add_markdown("goal | current | predicted frames appear here during a run")
             self.strip = gui.add_image(np.full((48, 64 * 3, 3), 40, np.uint8), format="png", visible=False)
-            from viser import uplot
-
-            self.plot = gui.add_uplot((np.zeros(2), np.zeros(2)), (uplot.Series(label="step"),
-                                      uplot.Series(label="value", stroke="#e8590c", width=2)),
-                                      scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
-                                      title="", aspect=2.0, visible=False)
+            self.plot = gui.add_image(np.full((8, 8, 3), 255, np.uint8), format="png", visible=False)
 
         with gui.add_folder("Collect data"):
             specs = list(SIM_SPECS) if state.is_simulated else [state.spec]
@@ -214,30 +257,49 @@ class JobsPanel:
             self.collect_button = gui.add_button("Start collection", icon="player-play")
             self.collect_button.on_click(lambda _: self._start_collect())
 
+        from tactile_studio.model.train import TrainConfig
+
+        train_defaults = TrainConfig()  # the CLI's defaults (tactile-studio train)
         with gui.add_folder("Train model", expand_by_default=False):
             self.train_data = gui.add_dropdown("Train on", self._datasets() or ["(no datasets)"])
             state.on("datasets", lambda _: self._refresh_datasets())
-            self.train_steps = gui.add_number("Steps", 20000, min=1, step=1)
+            self.train_config = gui.add_dropdown("Model config", TRAIN_CONFIGS, initial_value=train_defaults.config,
+                                                 hint="fast: for a CPU, predicts at 24x32; paper: the authors' "
+                                                      "SAVP at 48x64, for a GPU (slow on a CPU)")
+            self.train_steps = gui.add_number("Steps", train_defaults.steps, min=1, step=1,
+                                              hint="optimizer steps in all (a resumed model continues to this many)")
+            self.train_name = gui.add_text("Model name", "", hint="folder under models/; empty: <dataset>-<config>")
+            self.train_resume = gui.add_checkbox("Resume", False,
+                                                 hint="continue the model of this name (same dataset and config)")
             self.train_button = gui.add_button("Train", icon="brain")
             self.train_button.on_click(lambda _: self._start(self._train_job))
+            self.train_md = gui.add_markdown("the training and held-out loss appear here")
+            self.train_plot = gui.add_image(np.full((8, 8, 3), 255, np.uint8), format="png", visible=False)
 
+        from tactile_studio.control import MPC_PLUS
+        from tactile_studio.control.mpc import MPCConfig
+
+        cem = MPCConfig().cem  # the CLI's CEM (tactile-studio mpc); the three additions are mpc_plus's
         with gui.add_folder("Run toward the active goal"):
+            self.goal_md = gui.add_markdown(goal_line(state.active_goal))
+            state.on("active_goal", lambda name: self._show_goal(name))
+            state.on("goals", lambda _: self._show_goal(self.state.active_goal))
             self.mpc_steps = gui.add_number("Control steps", 20, min=1, step=1)
-            self.mpc_model = gui.add_dropdown("Model", job_defs.model_choices(state.models_dir),
+            self.mpc_model = gui.add_dropdown("Model", job_defs.model_choices(state.models_dir, task=state.task),
                                               initial_value=job_defs.BUNDLED,
                                               hint=f"bundled: the shipped {state.task or 'ball'} model; "
                                                    "or a model trained here (models/<name>)")
             state.on("models", lambda _: self._refresh_models())
-            self.cem_samples = gui.add_number("CEM samples", 200, min=8, step=1)
-            self.cem_iters = gui.add_number("CEM iterations", 3, min=1, step=1)
-            self.refine_steps = gui.add_number("Refine steps", REFINE_STEPS, min=0, step=1,
+            self.cem_samples = gui.add_number("CEM samples", cem.samples, min=8, step=1)
+            self.cem_iters = gui.add_number("CEM iterations", cem.iterations, min=1, step=1)
+            self.refine_steps = gui.add_number("Refine steps", MPC_PLUS["refine_steps"], min=0, step=1,
                                                hint="Adam steps polishing CEM's best plans through the model "
                                                     "(not in the paper; 0: the paper's planner)")
-            self.action_penalty = gui.add_number("Effort penalty", ACTION_PENALTY, min=0.0, step=1e-4,
+            self.action_penalty = gui.add_number("Effort penalty", MPC_PLUS["action_penalty"], min=0.0, step=1e-4,
                                                  hint="cost per squared planned action (normalised units) that "
                                                       "keeps MPC still near the goal (not in the paper; 0: the "
                                                       "paper's pixel cost alone)")
-            self.offset_correction = gui.add_checkbox("Offset correction", OFFSET_CORRECTION,
+            self.offset_correction = gui.add_checkbox("Offset correction", MPC_PLUS["offset_correction"],
                                                       hint="add the model's static error on the frame now to its "
                                                            "predictions before the cost (not in the paper)")
             self.mpc_button = gui.add_button("Run MPC", icon="target")
@@ -245,6 +307,8 @@ class JobsPanel:
             self.centroid_button = gui.add_button("Centroid baseline", icon="focus-centered")
             self.centroid_button.on_click(lambda _: self._start(self._centroid_job))
 
+        self._plot_at = 0.0  # time.monotonic() of the last live-plot redraw
+        self._show_goal(state.active_goal)  # a goal may have been made active while the panel was built
         runner.subscribe(self._on_status)
 
     # -- launching (GUI callbacks: build the job, post it, return) -----------------------
@@ -259,10 +323,8 @@ class JobsPanel:
 
     def _collect_job(self):
         spec = self.collect_rig.value
-        name = self.collect_name.value.strip() or f"{spec.split(':')[-1].replace('.toml', '')}-" \
-                                                  f"{datetime.now():%Y%m%d-%H%M%S}"
-        if "/" in name or name.startswith("."):
-            raise TactileStudioError(f"dataset name {name!r} must be a plain folder name")
+        name = self.collect_name.value.strip() or f"{Path(spec.split(':')[-1]).stem}-{datetime.now():%Y%m%d-%H%M%S}"
+        name = check_name("dataset", name)
         hardware = not self.state.is_simulated
         return self._defs.make_collect_job(spec, self.state.datasets_dir / name, int(self.collect_episodes.value),
                                            lend_rig=self.state.lend_rig if hardware else None)
@@ -280,14 +342,20 @@ class JobsPanel:
             self.train_data.value = names[0]
 
     def _train_job(self):
-        name = self.train_data.value
-        if name not in self._datasets():
+        dataset = self.train_data.value
+        if dataset not in self._datasets():
             raise TactileStudioError("no dataset to train on: collect one first")
-        return self._defs.make_train_job(self.state.datasets_dir / name, self.state.models_dir / name,
-                                         steps=int(self.train_steps.value))
+        config = self.train_config.value
+        name = check_name("model", self.train_name.value.strip() or f"{dataset}-{config}")
+        return self._defs.make_train_job(self.state.datasets_dir / dataset, self.state.models_dir / name,
+                                         steps=int(self.train_steps.value), config=config,
+                                         resume=bool(self.train_resume.value))
+
+    def _show_goal(self, name: str | None) -> None:
+        self.goal_md.content = goal_line(name)
 
     def _refresh_models(self) -> None:
-        names = self._defs.model_choices(self.state.models_dir)
+        names = self._defs.model_choices(self.state.models_dir, task=self.state.task)
         self.mpc_model.options = names
         if self.mpc_model.value not in names:
             self.mpc_model.value = self._defs.BUNDLED
@@ -318,6 +386,22 @@ class JobsPanel:
                                             run_dir=self.state.runs_dir / f"centroid-{datetime.now():%Y%m%d-%H%M%S}")
 
     # -- showing (runner thread) ---------------------------------------------------------
+    def _show_plots(self, status: JobStatus) -> None:
+        """The live loss curves (training) or the curve per step (runs), redrawn at most every PLOT_EVERY_S."""
+        curves, plot = status.progress.get("curves"), status.progress.get("plot")
+        if curves is None and (plot is None or len(plot.get("x", ())) < 2):
+            return
+        now = time.monotonic()
+        if status.running and now - self._plot_at < PLOT_EVERY_S:
+            return
+        self._plot_at = now
+        if curves is not None:
+            self.train_plot.image = curves_plot(curves).image
+            self.train_plot.visible = True
+        else:
+            self.plot.image = cost_plot(plot).image
+            self.plot.visible = True
+
     def _on_status(self, status: JobStatus) -> None:
         self.status_md.content = status_line(status)
         fraction = float(status.progress.get("fraction", 0.0) or 0.0)
@@ -333,12 +417,10 @@ class JobsPanel:
             self.strip.image = strip
             self.strip.visible = True
             self.strip_md.content = f"{status.name}: {status.progress.get('text', '')}"
-        plot = status.progress.get("plot")
-        if plot is not None and len(plot.get("x", ())) >= 2:
-            self.plot.data = (np.asarray(plot["x"], float), np.asarray(plot["y"], float))
-            self.plot.title = plot.get("title", "")
-            self.plot.visible = True
+        self._show_plots(status)
         if status.running:
+            if status.kind == "train":
+                self.train_md.content = f"**{status.name}:** {status.state}"
             return
         if status.state == "failed":
             self.state.notify(f"{status.name} failed", status.error or "unknown error", "error")
@@ -349,6 +431,10 @@ class JobsPanel:
         if status.kind == "collect":
             self.state.emit("datasets", status.result)
         elif status.kind == "train":
+            verdict = (status.result or {}).get("verdict")
+            self.train_md.content = (f"**{status.name}:** {status.state}"
+                                     + (f"; {status.error}" if status.error else "")
+                                     + (f"  \n**{verdict}**" if verdict else ""))
             self.state.emit("models", status.result)
         elif status.kind in ("mpc", "centroid"):
             self.state.emit("runs", status.result)

@@ -5,6 +5,11 @@ limited to the travel box, to drag the sensor to a target.
 The scene is in centimetres (``SCALE`` per mm) so that viser's default camera and grid
 suit a bench-top machine. Machine coordinates are the simulator's: table at z = 0, +z up,
 the stage position is the centre of the undeformed gel surface.
+
+"Pause 3D view" (:meth:`Stage3D.add_pause_switch`) hides the scene and stops sending it
+updates: a browser without a GPU draws the scene in software, and every scene update makes
+it redraw for a while, which held the live image at 1-11 fps on such a machine. Paused, the
+live image gets the browser to itself; resumed, the scene catches up at once.
 """
 
 from __future__ import annotations
@@ -31,6 +36,16 @@ def box_edges(limits: Limits) -> np.ndarray:
     return np.stack([[corners[a], corners[b]] for a, b in edges])
 
 
+def die_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """The simulated die's icosahedron: vertices (12, 3) in mm, faces (20, 3) vertex indices."""
+    import trimesh
+
+    from tactile_studio.rig.sim.tasks.die import DieTask
+
+    mesh = trimesh.creation.icosahedron()  # the simulator's construction, at its size
+    return np.asarray(mesh.vertices, dtype=float) * DieTask.circumradius_mm, np.asarray(mesh.faces, dtype=np.int64)
+
+
 def _mm(v) -> tuple[float, float, float]:
     x, y, z = (float(c) * SCALE for c in v)
     return (x, y, z)
@@ -44,8 +59,10 @@ class Stage3D:
         self.scene = scene
         limits = state.limits
         scene.set_up_direction("+z")
-        scene.add_grid("/grid", width=30.0, height=30.0, cell_size=1.0, section_size=5.0, position=(0, 0, -0.81))
-        scene.add_box("/base", color=(88, 92, 100), dimensions=_mm((180, 160, 8)), position=_mm((0, 0, -4.05)))
+        self._roots = [  # the top-level nodes, hidden together while the view is paused
+            scene.add_grid("/grid", width=30.0, height=30.0, cell_size=1.0, section_size=5.0, position=(0, 0, -0.81)),
+            scene.add_box("/base", color=(88, 92, 100), dimensions=_mm((180, 160, 8)), position=_mm((0, 0, -4.05))),
+        ]
         self._add_object(state.task)
         # gantry: moves in y; carries the beam and the two posts
         self.gantry = scene.add_frame("/gantry", show_axes=False)
@@ -68,7 +85,7 @@ class Stage3D:
                       position=_mm((0, 0, 2 + SENSOR_BODY_MM[2] / 2)), opacity=0.45)  # see the object under it
         scene.add_box("/gantry/xcar/zcar/gel", color=(235, 215, 170), dimensions=_mm((*GEL_MM, 2)),
                       position=_mm((0, 0, 1)), opacity=0.6)
-        scene.add_line_segments("/travel", box_edges(limits) * SCALE, (40, 160, 255), thickness=0.03)
+        travel = scene.add_line_segments("/travel", box_edges(limits) * SCALE, (40, 160, 255), thickness=0.03)
         # drag target: limited to the travel box; a drag ends in a go-to
         self._dragging = False
         self.gizmo = scene.add_transform_controls(
@@ -76,6 +93,10 @@ class Stage3D:
             translation_limits=tuple((lo * SCALE, hi * SCALE) for lo, hi in (limits.x_mm, limits.y_mm, limits.z_mm)),
             position=_mm(state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3))))
         self.gizmo.on_update(self._on_gizmo)
+        self._roots += [self.object, self.gantry, travel, self.gizmo]
+        self.paused = False
+        self.pause_switch = None  # the GUI checkbox, once add_pause_switch() made it
+        self._paused_note = None  # the floating note shown instead of the scene
         if initial_camera is not None:
             initial_camera.position = (13.0, -17.0, 10.0)
             initial_camera.look_at = (0.0, 0.0, 3.0)
@@ -86,22 +107,21 @@ class Stage3D:
         s = self.scene
         self.object = s.add_frame("/object", show_axes=False)
         if task == "ball":
-            s.add_cylinder("/bowl", radius=30 * SCALE, height=0.6 * SCALE, color=(120, 125, 135),
-                           position=(0, 0, -0.3 * SCALE))
+            self._roots.append(s.add_cylinder("/bowl", radius=30 * SCALE, height=0.6 * SCALE, color=(120, 125, 135),
+                                              position=(0, 0, -0.3 * SCALE)))
             s.add_icosphere("/object/ball", radius=3.5 * SCALE, color=(200, 205, 215), subdivisions=3)
         elif task == "stick":
             s.add_cylinder("/object/cap", radius=6 * SCALE, height=3 * SCALE, color=(60, 60, 66),
                            position=(0, 0, -1.5 * SCALE))
             s.add_cylinder("/object/shaft", radius=1.6 * SCALE, height=10 * SCALE, color=(90, 90, 96),
                            position=(0, 0, -8 * SCALE))
-            s.add_box("/stick_base", color=(70, 70, 75), dimensions=_mm((24, 24, 4)), position=_mm((0, 0, 2)))
+            self._roots.append(s.add_box("/stick_base", color=(70, 70, 75), dimensions=_mm((24, 24, 4)),
+                                         position=_mm((0, 0, 2))))
         elif task == "die":
-            import trimesh
-
-            mesh = trimesh.creation.icosahedron()
-            mesh.apply_scale(9.0 * SCALE)  # circumradius 9 mm: 18 mm across the vertices
-            mesh.visual.face_colors = (235, 235, 225, 255)
-            s.add_mesh_trimesh("/object/die", mesh)
+            vertices, faces = die_mesh()
+            # vertices and faces straight to viser: colouring a trimesh object needs scipy,
+            # which is not a dependency (it crashed the studio at start-up on sim:die)
+            s.add_mesh_simple("/object/die", vertices * SCALE, faces, color=(235, 235, 225), flat_shading=True)
 
     def _on_gizmo(self, event) -> None:
         if event.phase == "start":
@@ -114,7 +134,39 @@ class Stage3D:
         target_mm = self.state.limits.clip(np.asarray(self.gizmo.position, dtype=float) / SCALE)
         self.state.post_move_to(target_mm)
 
+    def add_pause_switch(self, gui):
+        """The "Pause 3D view" checkbox, in whatever GUI container is open, and the note that
+        stands in for the hidden scene (a small floating window over it); returns the checkbox."""
+        self.pause_switch = gui.add_checkbox(
+            "Pause 3D view", self.paused,
+            hint="hide the 3D stage and stop sending it updates: a browser without a GPU draws it in "
+                 "software, which slows the live image; the view catches up when resumed")
+        self.pause_switch.on_update(lambda _: self.set_paused(bool(self.pause_switch.value)))
+        self._paused_note = gui.add_panel(visible=self.paused)
+        with self._paused_note.add_tab("3D view paused", "player-pause"):
+            gui.add_markdown("The 3D stage is hidden and gets no updates, so the live image has the browser "
+                             "to itself. Jogging, goals and jobs work as usual.")
+            resume = gui.add_button("Show the 3D view", icon="player-play")
+            resume.on_click(lambda _: setattr(self.pause_switch, "value", False))  # its callback resumes
+        self._paused_note.float(x=24, y=170, width=300)
+        return self.pause_switch
+
+    def set_paused(self, paused: bool) -> None:
+        """Hide the scene and stop updating it (True), or show it again at the current pose (False)."""
+        paused = bool(paused)
+        if paused == self.paused:
+            return
+        self.paused = paused
+        if not paused:  # the next update() re-sends the poses
+            self._shown_mm = self._object_shown = None
+        for node in self._roots:
+            node.visible = not paused
+        if self._paused_note is not None:
+            self._paused_note.visible = paused
+
     def update(self, sample: Sample) -> None:
+        if self.paused:
+            return
         pos = sample.position_mm
         if pos is not None and (self._shown_mm is None or np.abs(pos - self._shown_mm).max() > MIN_MOVE_MM):
             self._shown_mm = np.array(pos, dtype=float)

@@ -28,13 +28,17 @@ import numpy as np
 
 from tactile_studio.errors import ConfigError, DeviceNotConnectedError, TactileStudioError
 from tactile_studio.rig import Rig, open_rig
-from tactile_studio.rig.contact import guarded_stage
-from tactile_studio.rig.guard import GuardedStage
+from tactile_studio.rig.base import AXES, finite_vector
+from tactile_studio.rig.contact import contact_test, guarded_stage, lower_until_contact
+from tactile_studio.rig.guard import FALLBACK_MAX_FEED_MM_MIN, GuardedStage
 
 log = logging.getLogger(__name__)
 
 JOG_OWNER = "jog"
 MAX_PENDING_MOVES = 3  # clicks beyond this while the stage is busy are dropped, not queued up
+# A continuous jog stops by itself when no "still held" message came for this long: a lost
+# release (a closed tab, a dropped message, a stalled connection) never leaves the stage running.
+JOG_DEADMAN_S = 0.5
 
 
 class HardwareBusyError(TactileStudioError, RuntimeError):
@@ -77,6 +81,56 @@ class HardwareLock:
             yield
         finally:
             self.release(owner)
+
+
+class Jog:
+    """One continuous jog, press to release, along one axis toward the travel box's edge.
+
+    The GUI keeps it alive (:meth:`keep_alive`, on every "still held" message) and ends it
+    (:meth:`release`); the motion worker runs it as one jog of the stage and stops it at
+    the release, or by itself when the keep-alives stop for ``deadman_s`` (a deadman).
+    Thread-safe: GUI threads call keep_alive/release while the worker polls :meth:`should_stop`.
+
+    Args:
+        axis: 0, 1, 2 for x, y, z.
+        direction: +1 or -1 (+z is up, away from the object).
+        feed_mm_min: the jog's feed (capped to the stage's max feed).
+        deadman_s: stop when no keep-alive came for this long (inf: only a release stops it).
+        contact: for "lower until contact", the contact test's (force N, image deviation levels).
+    """
+
+    def __init__(self, axis: int, direction: int, feed_mm_min: float, *, deadman_s: float = JOG_DEADMAN_S,
+                 contact: tuple[float, float] | None = None):
+        if axis not in (0, 1, 2) or direction not in (-1, 1):
+            raise ValueError(f"a jog needs axis 0-2 and direction +-1, got {axis!r}, {direction!r}")
+        self.axis, self.direction, self.feed_mm_min, self.deadman_s = axis, direction, float(feed_mm_min), deadman_s
+        self.contact = contact
+        self._alive_s = time.monotonic()
+        self._released = threading.Event()
+        self.deadman_fired = False
+        self.ended = threading.Event()  # the worker is done with it (it ran, or was skipped)
+
+    def keep_alive(self) -> None:
+        self._alive_s = time.monotonic()
+
+    def release(self) -> None:
+        self._released.set()
+
+    @property
+    def released(self) -> bool:
+        return self._released.is_set()
+
+    def should_stop(self) -> bool:
+        """Released, or the deadman ran out (the motion's stop test, called every few ms)."""
+        if self._released.is_set():
+            return True
+        if time.monotonic() - self._alive_s > self.deadman_s:
+            self.deadman_fired = True
+            return True
+        return False
+
+    def __repr__(self) -> str:
+        return f"Jog({'+' if self.direction > 0 else '-'}{AXES[self.axis]}, {self.feed_mm_min:g} mm/min)"
 
 
 @dataclass(frozen=True)
@@ -129,6 +183,8 @@ class StudioState:
         self._listeners: dict[str, list[Callable]] = defaultdict(list)
         self._notify_sink: Callable[[str, str, str], None] | None = None
         self._moves: queue.Queue = queue.Queue()
+        self._jog: Jog | None = None  # the continuous jog (or probe) posted last, until it ends
+        self._jog_lock = threading.Lock()
         self._closed = threading.Event()
         self._motion = threading.Thread(target=self._motion_loop, name="studio-motion", daemon=True)
         self._motion.start()
@@ -280,6 +336,38 @@ class StudioState:
     def post_home(self) -> None:
         self._post("home", ())
 
+    def post_jog(self, axis: int, direction: int, feed_mm_min: float) -> Jog:
+        """Start a continuous jog toward the edge of the travel box; returns it, to keep alive and release.
+
+        A jog already running (or a probe) is released first: one continuous motion at a time.
+        """
+        return self._post_jog(Jog(axis, direction, feed_mm_min))
+
+    def post_lower_until_contact(self, *, force_n: float, deviation_levels: float, feed_mm_min: float) -> Jog:
+        """Probe: lower the sensor slowly until the contact test says touching (the load cell
+        reads ``force_n``, or without one the image deviates ``deviation_levels``), then stop.
+        Through the contact guard; STOP, or the next jog, ends it. Returns its handle."""
+        probe = Jog(2, -1, feed_mm_min, deadman_s=float("inf"), contact=(float(force_n), float(deviation_levels)))
+        return self._post_jog(probe, kind="lower")
+
+    def _post_jog(self, jog: Jog, kind: str = "jog") -> Jog:
+        with self._jog_lock:
+            if self._jog is not None:
+                self._jog.release()
+            self._jog = jog
+        self._moves.put((kind, (jog,)))  # never dropped: a release must find it, and it ends by itself
+        return jog
+
+    def stage_max_feed_mm_min(self) -> float:
+        """The fastest jog feed the stage allows, mm/min (the feed control's upper bound)."""
+        rig = self._rig
+        return float(getattr(rig.stage, "max_feed_mm_min", FALLBACK_MAX_FEED_MM_MIN)) if rig else FALLBACK_MAX_FEED_MM_MIN
+
+    def measures_force(self) -> bool:
+        """Whether the rig has a load cell (the contact test and the guard use force, else the image)."""
+        rig = self._rig
+        return rig.force_n() is not None if rig is not None else self.is_simulated
+
     def post_unlock(self) -> None:
         self._post("unlock", ())
 
@@ -292,7 +380,10 @@ class StudioState:
         """Drop queued stage commands (the one running finishes)."""
         with contextlib.suppress(queue.Empty):
             while True:
-                self._moves.get_nowait()
+                kind, args = self._moves.get_nowait()
+                if kind in ("jog", "lower"):
+                    args[0].release()
+                    args[0].ended.set()
                 self._moves.task_done()
 
     def motion_idle(self) -> bool:
@@ -323,9 +414,14 @@ class StudioState:
                     raise DeviceNotConnectedError(self.why_no_rig())
                 stage = rig.stage
                 if kind == "move_by":
-                    self._manual_stage(rig).move_by(*args)
+                    here = np.asarray(stage.position_mm, dtype=float)
+                    self._clamped_move(rig, here + finite_vector(args, "move"), "step")
                 elif kind == "move_to":
-                    self._manual_stage(rig).move_to(*args)
+                    self._clamped_move(rig, finite_vector(args, "target"), "target")
+                elif kind == "jog":
+                    self._run_jog(rig, *args)
+                elif kind == "lower":
+                    self._run_lower(rig, *args)
                 elif kind == "home":
                     stage.home()
                 elif kind == "unlock":
@@ -343,6 +439,65 @@ class StudioState:
         except Exception as exc:  # a driver fault must not kill the motion worker
             log.exception("stage command %s failed", kind)
             self.notify("Stage error", f"{exc.__class__.__name__}: {exc}", "error")
+        finally:
+            if kind in ("jog", "lower"):
+                self._jog_done(args[0])
+
+    def _clamped_move(self, rig: Rig, target_mm: np.ndarray, what: str) -> None:
+        """A guarded move to ``target_mm``, clamped to the travel box (with a notice), never refused for it."""
+        limits = rig.stage.limits
+        target = limits.clip(target_mm)
+        if np.any(np.abs(target - target_mm) > 1e-9):
+            edges = ", ".join(f"{AXES[i]} {target[i]:.3f}" for i in range(3) if abs(target[i] - target_mm[i]) > 1e-9)
+            self.notify("Travel limit", f"the {what} would leave the travel box: stopped at its edge ({edges} mm)",
+                        "warning")
+        here = np.asarray(rig.stage.position_mm, dtype=float)
+        if np.max(np.abs(target - here)) < 5e-4:
+            return  # already there (at the edge): nothing to move
+        self._manual_stage(rig).move_to(*target)
+
+    def _run_jog(self, rig: Rig, jog: Jog) -> None:
+        """One continuous jog toward the box's edge along its axis, until released (or the deadman)."""
+        if jog.should_stop():
+            return  # released (or its browser went quiet) before the worker got to it
+        limits, axis = rig.stage.limits, jog.axis
+        here = np.asarray(rig.stage.position_mm, dtype=float)
+        target = here.copy()
+        target[axis] = (limits.upper if jog.direction > 0 else limits.lower)[axis]
+        name = AXES[axis]
+        if abs(target[axis] - here[axis]) < 5e-4:
+            self.notify("Travel limit", f"already at the edge of the travel box ({name} {target[axis]:.3f} mm)",
+                        "warning")
+            return
+        arrived = self._manual_stage(rig).jog_watched(*target, feed_mm_min=jog.feed_mm_min, stop_when=jog.should_stop)
+        if arrived:
+            self.notify("Travel limit", f"the jog stopped at the edge of the travel box ({name} {target[axis]:.3f} mm)",
+                        "warning")
+        elif jog.deadman_fired and not jog.released:
+            self.notify("Jog stopped", f"no 'still held' message from the browser for {jog.deadman_s:g} s "
+                        "(a slow connection, or the release was lost); press again to go on", "warning")
+
+    def _run_lower(self, rig: Rig, probe: Jog) -> None:
+        """Lower until contact: one slow guarded descent, stopped by the contact test."""
+        if probe.contact is None:
+            raise ValueError("lower until contact needs its contact test's settings")
+        force_n, deviation_levels = probe.contact
+        touching = contact_test(rig, force_n=force_n, deviation_levels=deviation_levels)
+        z = lower_until_contact(self._manual_stage(rig), touching, feed_mm_min=probe.feed_mm_min,
+                                cancel=lambda: probe.released)
+        if z is not None:
+            force = rig.force_n()
+            felt = f"{force:.2f} N" if force is not None else f"the image deviates {deviation_levels:g}+ levels"
+            self.notify("Contact", f"touching at z {z:.3f} mm ({felt})", "success")
+        elif not probe.released:
+            self.notify("No contact", f"reached the bottom of the travel (z {rig.stage.limits.z_mm[0]:.3f} mm) "
+                        "without touching anything", "warning")
+
+    def _jog_done(self, jog: Jog) -> None:
+        jog.ended.set()
+        with self._jog_lock:
+            if self._jog is jog:
+                self._jog = None
 
     def _manual_stage(self, rig: Rig) -> GuardedStage:
         """The rig's stage behind the contact guard: a jog presses no harder than a job may (6 N)."""
@@ -357,6 +512,9 @@ class StudioState:
         The stage stays locked until Unlock.
         """
         self.cancel_pending_moves()
+        jog = self._jog
+        if jog is not None:
+            jog.release()  # the stop below halts it; released, it never restarts after Unlock
         rig = self._rig
         if rig is not None:
             try:

@@ -3,6 +3,12 @@
 Every tile is shown at the model size (48x64) upscaled by an integer factor with nearest
 neighbour, so the pixels the model sees stay visible. Inputs may be RGB ``uint8 (H, W, 3)``
 at any size, or model outputs: float in [0, 1] shaped ``(3, H, W)`` or ``(H, W, 3)``.
+
+Readable at the size they are shown: the panels fit an image to their width (about 360
+px), so the studio draws strips at ``PANEL_SCALE`` (256 px tiles) in at most
+``PANEL_COLS`` columns, and every label grows with its tile (:func:`label_bar`). viser's
+image element has an expand button (hover the image) that opens it in a modal at up to its
+natural size, so a strip drawn at 256 px tiles enlarges to them.
 """
 
 from __future__ import annotations
@@ -16,6 +22,38 @@ from tactile_studio.rig import MODEL_SIZE, to_model_image
 
 BACKGROUND = (30, 30, 30)
 LABEL_COLOR = (235, 235, 235)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+PANEL_SCALE = 4  # 48x64 tiles drawn at 192x256: three across fit a panel at ~120 px, the modal shows them whole
+PANEL_COLS = 3  # tiles per row in a panel (each ~120 px wide there; five were ~60 px)
+
+
+def label_height(width_px: int) -> int:
+    """The label bar's height for a tile ``width_px`` wide: 14 px at 128 px, growing with the tile
+    (about 15 % of its width), so a label shrunk with its tile to a panel's width stays readable."""
+    return max(14, int(round(0.15 * width_px - 5)))
+
+
+def label_bar(text: str, width_px: int, *, height_px: int | None = None, color=LABEL_COLOR) -> np.ndarray:
+    """One line of ``text`` in a bar ``width_px`` wide (the font fills the bar; text that does not fit is cut)."""
+    h = height_px or label_height(width_px)
+    bar = np.full((h, max(1, width_px), 3), BACKGROUND, np.uint8)
+    scale = h / 36.0
+    thickness = 1 if h < 24 else 2
+    smallest = 0.75 * scale  # a long label shrinks a little before it is cut
+    while scale > smallest and cv2.getTextSize(text, FONT, scale, thickness)[0][0] > width_px - 4:
+        scale *= 0.95
+    while text and cv2.getTextSize(text, FONT, scale, thickness)[0][0] > width_px - 4:
+        text = text[:-1]
+    cv2.putText(bar, text, (3, h - max(3, int(round(0.27 * h)))), FONT, scale, color, thickness, cv2.LINE_AA)
+    return bar
+
+
+def labelled(image: np.ndarray, label: str | None) -> np.ndarray:
+    """``image`` (RGB uint8, any size) with a label bar on top (none when ``label`` is empty)."""
+    image = as_rgb_uint8(image)
+    if not label:
+        return image
+    return np.concatenate([label_bar(label, image.shape[1]), image], axis=0)
 
 
 def as_rgb_uint8(image) -> np.ndarray:
@@ -42,12 +80,7 @@ def tile(image, *, scale: int = 3, label: str | None = None, size: tuple[int, in
     if image is None:
         cv2.line(big, (0, 0), (big.shape[1] - 1, big.shape[0] - 1), (110, 110, 110), 1)
         cv2.line(big, (0, big.shape[0] - 1), (big.shape[1] - 1, 0), (110, 110, 110), 1)
-    if label:
-        bar_h = 14
-        bar = np.full((bar_h, big.shape[1], 3), BACKGROUND, np.uint8)
-        cv2.putText(bar, label[:24], (2, bar_h - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, LABEL_COLOR, 1, cv2.LINE_AA)
-        big = np.concatenate([bar, big], axis=0)
-    return big
+    return labelled(big, label)
 
 
 def hstack(tiles: Sequence[np.ndarray], *, gap_px: int = 4) -> np.ndarray:
@@ -148,25 +181,29 @@ def vstack(images: Sequence[np.ndarray], *, gap_px: int = 6) -> np.ndarray:
 
 def caption(text: str, width: int, *, height: int = 16) -> np.ndarray:
     """A bar of ``width`` pixels holding one line of text (headings inside a composed image)."""
-    bar = np.full((height, max(1, width), 3), BACKGROUND, np.uint8)
-    cv2.putText(bar, text[:120], (2, height - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, LABEL_COLOR, 1, cv2.LINE_AA)
-    return bar
+    return label_bar(text, width, height_px=height)
 
 
-def every(frames: Sequence, stride: int) -> tuple[list, list[int]]:
-    """Every ``stride``-th frame of a plan (the last always kept) and how far ahead each is (1-based)."""
+def thinned(frames: Sequence, at_most: int) -> tuple[list, list[int]]:
+    """At most ``at_most`` frames of a plan, evenly strided (the last always kept), and how far
+    ahead each is (1-based)."""
     n = len(frames)
     if n == 0:
         return [], []
-    stride = max(1, int(stride))
+    stride = max(1, -(-n // max(1, int(at_most))))
     ahead = list(range(stride, n + 1, stride))
     if not ahead or ahead[-1] != n:
         ahead.append(n)
     return [frames[k - 1] for k in ahead], ahead
 
 
+def titled(title: str, body: np.ndarray, *, width: int | None = None) -> list[np.ndarray]:
+    """A heading bar (sized for panel-scale tiles) over ``body``: two rows for :func:`vstack`."""
+    return [caption(title, width or body.shape[1], height=label_height(64 * PANEL_SCALE)), body]
+
+
 def compare_rows(predicted: Sequence, actual: Sequence, *, first_step: int = 0, scale: int = 2, cols: int = 8,
-                 gap_px: int = 2) -> np.ndarray:
+                 gap_px: int = 2, ahead: Sequence[int] | None = None) -> np.ndarray:
     """A plan's predicted frames against the real frames that followed, in pairs of rows.
 
     Args:
@@ -175,17 +212,21 @@ def compare_rows(predicted: Sequence, actual: Sequence, *, first_step: int = 0, 
             ended; missing ones are drawn as empty tiles).
         first_step: the control step the plan was made at (labels show absolute steps).
         cols: tiles per row; each chunk of ``cols`` gives a "pred" row and a "real" row.
+        ahead: how far ahead each predicted frame is (default 1, 2, ...; e.g. 3, 6, 9 for
+            every third frame of a plan, with ``actual`` the real frames at those steps).
     """
     predicted = list(predicted)
     if not predicted:
         raise ValueError("no predicted frames to compare")
     actual = list(actual)
+    ahead = list(range(1, len(predicted) + 1)) if ahead is None else list(ahead)
     rows = []
     for c0 in range(0, len(predicted), cols):
         idx = range(c0, min(c0 + cols, len(predicted)))
-        rows.append(hstack([tile(predicted[i], scale=scale, label=f"pred {first_step + i + 1}") for i in idx],
+        rows.append(hstack([tile(predicted[i], scale=scale, label=f"pred {first_step + ahead[i]}") for i in idx],
                            gap_px=gap_px))
         real = hstack([tile(actual[i] if i < len(actual) else None, scale=scale,
-                            label=f"real {first_step + i + 1}") for i in idx], gap_px=gap_px)
+                            label=f"real {first_step + ahead[i]}") for i in idx], gap_px=gap_px)
         rows.append(vstack([rows.pop(), real], gap_px=gap_px))
     return vstack(rows, gap_px=4 * gap_px)
+

@@ -191,6 +191,43 @@ def scan_models(models_dir: Path) -> tuple[list[Path], list[Skipped]]:
     return newest_first(good), skipped
 
 
+def goal_digest(goal_model) -> str:
+    """A short fingerprint of a run's goal (its 48x64 image, RGB uint8): runs toward the same
+    goal image share it, whatever the goal is called now or whoever made the run."""
+    import hashlib
+
+    import numpy as np
+
+    arr = np.ascontiguousarray(goal_model, dtype=np.uint8)
+    return hashlib.sha1(arr.tobytes() + repr(arr.shape).encode()).hexdigest()[:12]
+
+
+_MODEL_TASKS: dict[tuple[str, int, int], str | None] = {}  # (path, mtime_ns, size) -> task
+
+
+def model_task(folder: Path) -> str | None:
+    """The task a model folder's ``model.pt`` was trained on (None: not recorded, or unreadable).
+
+    Read once per file version (the checkpoint is opened as data, ``weights_only``); a model
+    whose checkpoint cannot be read shows up when a job loads it, with the reason.
+    """
+    path = Path(folder) / "model.pt"
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    if key not in _MODEL_TASKS:
+        try:
+            from tactile_studio.model.checkpoint import read_checkpoint
+
+            task = read_checkpoint(path).get("task")
+        except Exception:  # RecordingError, or whatever a stranger's file provokes: the job will say
+            task = None
+        _MODEL_TASKS[key] = task if isinstance(task, str) else None
+    return _MODEL_TASKS[key]
+
+
 def reason_for(exc: Exception, path: Path) -> str:
     """Why ``path`` was refused, from the exception its reader raised (without repeating the path)."""
     text = str(exc)

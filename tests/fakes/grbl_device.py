@@ -6,7 +6,8 @@ its own serial code runs unchanged. The fake thread serves the master end:
 - real-time bytes ``?`` ``!`` ``~`` 0x18 0x85 are picked out of the stream at once;
 - lines answer ``ok`` / ``error:N``; ``$$`` prints settings; ``$X``, ``$H``, ``$J=``;
 - jogs follow a trapezoidal profile from the feed, ``$11x`` max rates and ``$12x``
-  accelerations, so a status report goes Idle -> Jog -> Idle in real time;
+  accelerations, so a status report goes Idle -> Jog -> Idle in real time; a jog queued
+  behind one in the same direction blends into it (the planner's junction at full speed);
 - ``error:15`` for jog targets outside its own soft limits ([-$13x, 0], when ``$20=1``);
 - a soft reset while moving gives ``ALARM:3``, the banner and the unlock reminder;
 - :meth:`unplug` makes the port vanish, :meth:`replug` brings a new one at the same path.
@@ -35,7 +36,8 @@ _WORD = re.compile(r"([A-Z])([-+]?[0-9]*\.?[0-9]+)")
 
 
 class Motion:
-    """A straight move from ``p0`` by ``length`` along ``unit`` with a trapezoidal speed profile."""
+    """A straight move from ``p0`` by ``length`` along ``unit`` with a trapezoidal speed profile,
+    entered at speed ``v0`` (0 from rest; more where it continues a blended jog)."""
 
     def __init__(self, p0, unit, length, v0, vmax, accel, t0, *, decel_only=False):
         self.p0, self.unit, self.t0, self.a = list(p0), unit, t0, accel
@@ -44,19 +46,21 @@ class Motion:
             self.length = v0 * v0 / (2 * accel)
             self.t_acc, self.t_cruise, self.vpeak = 0.0, 0.0, v0
         else:
-            vpeak = min(vmax, math.sqrt(accel * length))
-            d_ramp = vpeak * vpeak / accel
+            # ramp v0 -> vpeak -> 0 within the length: vpeak^2 = (2 a L + v0^2) / 2 when it cannot cruise
+            vpeak = max(v0, min(vmax, math.sqrt(accel * length + v0 * v0 / 2)))
+            d_ramps = (vpeak * vpeak - v0 * v0) / (2 * accel) + vpeak * vpeak / (2 * accel)
             self.length, self.vpeak = length, vpeak
-            self.t_acc, self.t_cruise = vpeak / accel, (length - d_ramp) / vpeak if vpeak > 0 else 0.0
+            self.t_acc = (vpeak - v0) / accel
+            self.t_cruise = max(0.0, length - d_ramps) / vpeak if vpeak > 0 else 0.0
         self.duration = self.t_acc + self.t_cruise + self.vpeak / accel
 
     def s_v(self, t: float) -> tuple[float, float]:
         """Distance travelled (mm) and speed (mm/s) at absolute time ``t``."""
         t = min(max(t - self.t0, 0.0), self.duration)
-        a, vp = self.a, self.vpeak
+        a, vp, v0 = self.a, self.vpeak, self.v0
         if t <= self.t_acc:
-            return 0.5 * a * t * t, a * t
-        s_acc = 0.5 * a * self.t_acc**2
+            return v0 * t + 0.5 * a * t * t, v0 + a * t
+        s_acc = v0 * self.t_acc + 0.5 * a * self.t_acc**2
         if t <= self.t_acc + self.t_cruise:
             return s_acc + vp * (t - self.t_acc), vp
         td = t - self.t_acc - self.t_cruise
@@ -390,9 +394,34 @@ class FakeGrbl:
         now = time.monotonic()
         if self.motion is None:
             self._start(target, feed_mm_min, now)
+        elif not self.queue and self._continues(target, now):
+            self._blend(target, feed_mm_min, now)
         else:
             self.queue.append((target, feed_mm_min))
         self._send("ok")
+
+    def _continues(self, target, now: float) -> bool:
+        """Whether ``target`` lies straight ahead of the running jog (so the planner blends it in)."""
+        here = self.motion.position(now)
+        delta = [t - p for t, p in zip(target, here, strict=True)]
+        length = math.sqrt(sum(d * d for d in delta))
+        return length > 1e-6 and sum(d * u for d, u in zip(delta, self.motion.unit, strict=True)) > length * (1 - 1e-9)
+
+    def _blend(self, target, feed_mm_min: float, now: float) -> None:
+        """Go on to ``target`` from where the running jog is, at its speed: no stop in between."""
+        m = self.motion
+        here, (_, v) = m.position(now), m.s_v(now)
+        length = math.sqrt(sum((t - p) ** 2 for t, p in zip(target, here, strict=True)))
+        vmax = self._vmax(m.unit, feed_mm_min)
+        self.motion = Motion(here, m.unit, length, min(v, vmax), vmax, m.a, now)
+
+    def _vmax(self, unit, feed_mm_min: float) -> float:
+        """The feed, capped by each axis's ``$11x`` max rate, mm/s."""
+        vmax = feed_mm_min / 60.0
+        for i, u in enumerate(unit):
+            if abs(u) > 1e-12:
+                vmax = min(vmax, self.settings[110 + i] / 60.0 / abs(u))
+        return vmax
 
     def motion_target(self) -> list[float]:
         m = self.motion
@@ -404,11 +433,10 @@ class FakeGrbl:
         if length < 1e-6:
             return
         unit = [d / length for d in delta]
-        vmax, accel = feed_mm_min / 60.0, math.inf
+        accel = math.inf
         for i, u in enumerate(unit):
             if abs(u) > 1e-12:
-                vmax = min(vmax, self.settings[110 + i] / 60.0 / abs(u))
                 accel = min(accel, self.settings[120 + i] / abs(u))
-        self.motion = Motion(self.pos, unit, length, 0.0, vmax, accel, now)
+        self.motion = Motion(self.pos, unit, length, 0.0, self._vmax(unit, feed_mm_min), accel, now)
         self.state = "Jog"
         self.jogs_started += 1

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from tactile_studio.errors import StageAlarmError
-from tactile_studio.rig.base import GroundTruth, Limits, Rig
+from tactile_studio.rig.base import GroundTruth, Limits, Rig, jog_feed
 from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
 from tactile_studio.rig.sim.tasks import PixelGrid, make_task
 from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
@@ -26,7 +26,8 @@ class SimStage:
     """The simulated CNC stage. Blocking moves; :meth:`stop` halts a move from any thread.
 
     It is also a :class:`~tactile_studio.rig.base.WatchedStage`: a check can halt a move
-    part way (the contact guard watches the load cell during every move).
+    part way (the contact guard watches the load cell during every move), and a
+    :class:`~tactile_studio.rig.base.JoggingStage`: one continuous jog at a chosen feed.
     """
 
     def __init__(self, world: SimWorld, limits: Limits):
@@ -65,14 +66,29 @@ class SimStage:
         it returns True, True when the move arrived."""
         return self._move(self._limits.check((x, y, z)), until=stop_when, check_mm=every_mm)
 
+    @property
+    def max_feed_mm_min(self) -> float:
+        return self._world.config.max_feed_mm_min
+
+    def jog_watched(self, x: float, y: float, z: float, *, feed_mm_min: float, stop_when: Callable[[], bool],
+                    every_mm: float = float("inf")) -> bool:
+        """Jog toward (x, y, z) mm as one move that ramps up, cruises at ``feed_mm_min`` and
+        ramps down; ``stop_when()`` runs at least every ``every_mm`` of travel and every 20 ms
+        of simulated time, and halts the carriage where it is when it returns True (False
+        is returned, the stage idle). True when it arrived."""
+        target = self._limits.check((x, y, z))
+        feed = jog_feed(feed_mm_min, self.max_feed_mm_min)
+        return self._move(target, until=stop_when, check_mm=every_mm, jog_feed_mm_min=feed)
+
     def _move(self, target_mm: np.ndarray, *, until: Callable[[], bool] | None = None,
-              check_mm: float = float("inf")) -> bool:
+              check_mm: float = float("inf"), jog_feed_mm_min: float | None = None) -> bool:
         if self._state == "locked":
             raise StageAlarmError("the stage is stopped; call unlock() before moving it again")
         self._state = "moving"
         self._target_mm = target_mm
         try:
-            completed = self._world.move(target_mm, stop=self._stop, until=until, check_mm=check_mm)
+            completed = self._world.move(target_mm, stop=self._stop, until=until, check_mm=check_mm,
+                                         jog_feed_mm_min=jog_feed_mm_min)
         except BaseException:
             self._target_mm = self.position_mm
             self._state = "idle" if not self._stop.is_set() else "locked"

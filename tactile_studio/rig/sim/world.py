@@ -39,6 +39,8 @@ class PhysicsConfig:
 
     timestep_s: float = 0.002  # stable with the stiff carriage servo and the 1.4 g ball
     feed_mm_min: float = 1200.0  # a 6 mm step takes ~0.45 s: the paper's bench ran at 1.5 Hz
+    max_feed_mm_min: float = 2400.0  # the fastest jog the studio may ask for (40 mm/s)
+    jog_accel_mm_s2: float = 500.0  # jogs ramp up and down at this (a small CNC's $12x), then cruise at the feed
     settle_s: float = 0.04  # after each move, let the scene come to rest
     gel_stiffness_n_per_mm: float = GEL_STIFFNESS_N_PER_MM
     gel_damping_ratio: float = 0.7
@@ -50,8 +52,8 @@ class PhysicsConfig:
     realtime: bool = False  # sleep so that simulated motion takes wall-clock time (the studio)
 
     def __post_init__(self) -> None:
-        for name in ("timestep_s", "feed_mm_min", "gel_stiffness_n_per_mm", "gel_travel_mm",
-                     "gel_friction", "pad_mass_kg", "carriage_mass_kg", "carriage_kp_n_per_m"):
+        for name in ("timestep_s", "feed_mm_min", "max_feed_mm_min", "jog_accel_mm_s2", "gel_stiffness_n_per_mm",
+                     "gel_travel_mm", "gel_friction", "pad_mass_kg", "carriage_mass_kg", "carriage_kp_n_per_m"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"PhysicsConfig.{name} must be a positive number, got {value!r}")
@@ -101,6 +103,25 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
 def _smoothstep(s: np.ndarray) -> np.ndarray:
     """Minimum-jerk-like profile: zero velocity at both ends of a move."""
     return s * s * (3.0 - 2.0 * s)
+
+
+def _trapezoid(distance_mm: float, speed_mm_s: float, accel_mm_s2: float, dt_s: float) -> np.ndarray:
+    """A jog's profile: the fraction of ``distance_mm`` done after each of its ``n`` steps, (n,).
+
+    Ramp up at ``accel_mm_s2``, cruise at ``speed_mm_s``, ramp down (a triangle when the
+    move is too short to reach the speed), as a CNC's planner does.
+    """
+    v, a = speed_mm_s, accel_mm_s2
+    if v * v / a > distance_mm:  # never reaches the speed
+        v = math.sqrt(a * distance_mm)
+    t_ramp = v / a
+    t_cruise = (distance_mm - v * t_ramp) / v
+    total = 2 * t_ramp + t_cruise
+    t = np.minimum(np.arange(1, int(math.ceil(total / dt_s)) + 1) * dt_s, total)
+    td = np.clip(t - t_ramp - t_cruise, 0.0, t_ramp)  # time into the ramp down
+    s = (0.5 * a * np.minimum(t, t_ramp) ** 2 + v * np.clip(t - t_ramp, 0.0, t_cruise)
+         + v * td - 0.5 * a * td**2)
+    return np.minimum(s / distance_mm, 1.0)
 
 
 class SimWorld:
@@ -183,7 +204,7 @@ class SimWorld:
             mujoco.mj_forward(self.model, self.data)
 
     def move(self, target_mm, stop: threading.Event | None = None, *, until: Callable[[], bool] | None = None,
-             check_mm: float = math.inf) -> bool:
+             check_mm: float = math.inf, jog_feed_mm_min: float | None = None) -> bool:
         """Drive the carriage to ``target_mm`` along a straight line, then settle.
 
         Args:
@@ -193,6 +214,9 @@ class SimWorld:
                 most ``check_mm`` in between) and after the settling; when it returns True
                 the carriage holds where it is. It runs outside the lock.
             check_mm: see ``until``.
+            jog_feed_mm_min: None: the smooth point-to-point profile at the configured feed
+                (every stage move). A feed: a jog, ramping at ``jog_accel_mm_s2`` and
+                cruising at this feed (the studio's continuous jogs and probing).
 
         Returns:
             True when the move completed, False when ``stop`` or ``until`` halted it.
@@ -205,13 +229,16 @@ class SimWorld:
         duration_s = max(0.02, 1.5 * distance_mm / speed_mm_s) if distance_mm > 1e-9 else 0.0
         n_move = int(math.ceil(duration_s / cfg.timestep_s))
         profile = _smoothstep(np.arange(1, n_move + 1) / n_move) if n_move else np.zeros(0)
+        per_step_mm = 1.5 * distance_mm / n_move if n_move else 0.0  # the smoothstep's steepest slope
+        if jog_feed_mm_min is not None and distance_mm > 1e-9:
+            profile = _trapezoid(distance_mm, jog_feed_mm_min / 60.0, cfg.jog_accel_mm_s2, cfg.timestep_s)
+            n_move = len(profile)
+            per_step_mm = jog_feed_mm_min / 60.0 * cfg.timestep_s
         n_settle = int(math.ceil(cfg.settle_s / cfg.timestep_s))
         wall_start = time.perf_counter()
         chunk = 10  # steps between lock releases, so readers are not starved
-        if until is not None and n_move:
-            # The smoothstep's steepest slope is 1.5 / n_move of the distance per step.
-            per_step_mm = 1.5 * distance_mm / n_move
-            chunk = max(1, int(min(chunk, check_mm / per_step_mm))) if per_step_mm > 0 else chunk
+        if until is not None and n_move and per_step_mm > 0:
+            chunk = max(1, int(min(chunk, check_mm / per_step_mm)))
         for i0 in range(0, n_move + n_settle, chunk):
             if stop is not None and stop.is_set():
                 self._hold()
