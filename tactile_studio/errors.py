@@ -46,3 +46,25 @@ class StageCommandError(TactileStudioError, RuntimeError):
 
 class ContactLimitError(StageLimitError):
     """The contact guard refused or stopped a downward move: the gel is pressed too hard."""
+
+
+class DevicePortBusyError(DeviceNotConnectedError):
+    """A device's port is held by another program (opened for exclusive use); the message names
+    the holder where it can, and how to stop the machine from there."""
+
+
+class StageInterruptedError(StageAlarmError):
+    """A move ended before its target: stop(), the machine's feed hold or a jog cancel, an alarm or
+    a reset. The message says where the stage stopped and why; the stage is locked until unlock().
+
+    Attributes:
+        position_mm: (x, y, z) where the stage came to rest, mm (None where unknown).
+        target_mm: (x, y, z) the move was going to, mm.
+        reason: why it stopped, in words.
+    """
+
+    def __init__(self, message: str, *, position_mm=None, target_mm=None, reason: str = ""):
+        super().__init__(message)
+        self.position_mm = None if position_mm is None else tuple(float(v) for v in position_mm)
+        self.target_mm = None if target_mm is None else tuple(float(v) for v in target_mm)
+        self.reason = reason

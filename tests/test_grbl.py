@@ -17,12 +17,14 @@ from tactile_studio.errors import (
     DeviceTimeoutError,
     StageAlarmError,
     StageCommandError,
+    StageInterruptedError,
     StageLimitError,
 )
 from tactile_studio.rig import Limits, Stage
 from tactile_studio.rig import grbl_protocol as gp
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
 from tests.fakes.grbl_device import FakeGrbl
+from tests.support import wait_until
 
 FAST = dict(boot_wait_s=0.0, connect_timeout_s=2.0, command_timeout_s=1.0, poll_interval_s=0.02,
             stop_timeout_s=1.0, motion_margin_s=2.0, feed_mm_min=6000.0)
@@ -46,6 +48,10 @@ def stage(device):
 
 def jogs(dev) -> list[str]:
     return [line for line in dev.lines if line.startswith("$J=")]
+
+
+def alarms(dev) -> list[str]:
+    return [line for line in dev.sent if line.startswith("ALARM:")]
 
 
 class Background:
@@ -126,8 +132,9 @@ def test_connect_reads_settings_and_moves_nothing(device, stage):
     assert stage.state == "idle"
     assert stage.limits == Limits((-200.0, 0.0), (-200.0, 0.0), (-50.0, 0.0))  # GRBL's [-$13x, 0]
     np.testing.assert_allclose(stage.position_mm, [0, 0, 0])
-    assert device.lines == ["$$"] and device.realtime[0] == 0x18  # soft reset woke it; no motion
-    assert "Grbl 1.1h" in stage.info()["firmware"]
+    # a board that keeps running when the port opens: '?' answered at once, no reset, no banner wait
+    assert device.lines == ["$I", "$$"] and set(device.realtime) == {ord("?")}
+    assert "Grbl 1.1h" in stage.info()["firmware"] and "no reset" in stage.info()["connect"]
 
 
 def test_slow_machine_warns(tmp_path, caplog):
@@ -206,17 +213,19 @@ def test_limits_wider_than_the_machine_travel_are_refused_at_connect(device):
 
 
 # ---------------------------------------------------------------------- stop, alarms, unlock, home
-def test_stop_during_a_move_holds_resets_and_locks(device):
+def test_stop_during_a_move_holds_and_locks_without_a_reset(device):
     with GrblStage(config(device.port, feed_mm_min=3000.0)) as st:
         job = Background(st.move_by, -150.0, 0.0, 0.0)  # 3 s at 50 mm/s
-        time.sleep(0.3)
+        wait_until(lambda: device.pos[0] < -5.0, 10.0, "the move", poll_s=0.005)
         st.stop()
-        assert isinstance(job.join(), StageAlarmError)
+        error = job.join()
+        assert isinstance(error, StageInterruptedError) and "stop()" in str(error)
         assert st.state == "locked"
-        rt = device.realtime
-        assert rt.index(ord("!")) < len(rt) - 1 - rt[::-1].index(0x18)  # feed hold before the reset
+        # the feed hold cancels a jog: GRBL ramps down and is Idle, so no reset (and no ALARM:3)
+        assert ord("!") in device.realtime and 0x18 not in device.realtime and not alarms(device)
         x = st.position_mm[0]
-        assert -150.0 < x < -5.0  # stopped part way
+        assert -150.0 < x < -5.0 and x == pytest.approx(device.pos[0], abs=1e-3)  # stopped part way, known
+        assert error.position_mm[0] == pytest.approx(x, abs=1e-3) and error.target_mm == (-150.0, 0.0, 0.0)
         with pytest.raises(StageAlarmError, match="unlock"):
             st.move_by(0.0, 0.0, -1.0)
         assert len(jogs(device)) == 1
@@ -279,7 +288,7 @@ def test_jog_cancel_ends_a_move_early(device, stage):
 def test_gcode_during_jog_is_locked_out(device, stage):
     stage.jog(-50.0, 0.0, 0.0)
     with pytest.raises(StageAlarmError, match="error:9"):
-        stage._command("G4 P0", 1.0)  # why moves poll '?' instead of a dwell
+        stage._link.command("G4 P0", 1.0)  # why moves poll '?' instead of a dwell
     stage.cancel_jog()
 
 

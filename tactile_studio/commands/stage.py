@@ -2,7 +2,12 @@
 
 With a ``rig.toml`` only the stage is opened (no camera needed, so an unplugged camera
 never keeps you from stopping), except for ``jog`` on a rig with a ``[guard]``: then the
-whole rig opens so that the contact guard protects the gel.
+whole rig opens so that the contact guard protects the gel. Ctrl-C during ``jog`` stops the
+machine (a feed hold: it ramps down and keeps its position) and leaves the stage locked.
+
+A GRBL port belongs to one program at a time: while another one drives the machine (the
+studio, a running ``jog``), every command here says which program holds it and how to stop
+the machine there; it sends nothing.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Talk to the rig's stage from a shell. Positions are machine coordinates in mm; "
         "+z moves the sensor up, away from the object.",
     )
-    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick, sim:die or path/to/rig.toml")
+    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick, sim:die (optionally :ideal or :bench) or path/to/rig.toml")
     p.add_argument("-v", "--verbose", action="store_true", help="show the driver's log (GRBL lines, warnings)")
     actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     actions.add_parser("status", help="state, position, limits and machine settings")
@@ -29,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     for axis in ("dx", "dy", "dz"):
         jog.add_argument(axis, type=float, metavar=axis.upper(), help=f"{axis[1]} move, mm")
     actions.add_parser("home", help="run the machine's homing cycle ($H)")
-    actions.add_parser("unlock", help="clear a stop or alarm ($X), reconnecting after a lost port")
-    actions.add_parser("stop", help="emergency stop: feed hold, soft reset; locked until unlock")
+    actions.add_parser("unlock", help="clear a stop or alarm: reconnect a lost port, reset where GRBL needs it, $X")
+    actions.add_parser("stop", help="emergency stop: feed hold, reset only where needed; locked until unlock")
     p.set_defaults(func=run)
 
 
@@ -46,7 +51,10 @@ def _print_status(stage, spec: str) -> None:
     print(f"limits:   x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm")
     info = getattr(stage, "info", None)
     if callable(info):
-        for key, value in info().items():
+        facts = info()
+        if "position check" in facts:
+            print(f"WARNING: {facts['position check']}")
+        for key, value in facts.items():
             print(f"{key}: {value}")
 
 
@@ -73,7 +81,13 @@ def run(args: argparse.Namespace) -> int:
         if args.action == "status":
             _print_status(stage, args.rig)
         elif args.action == "jog":
-            stage.move_by(args.dx, args.dy, args.dz)
+            try:
+                stage.move_by(args.dx, args.dy, args.dz)
+            except KeyboardInterrupt:
+                stage.stop()
+                print(f"stopped by Ctrl-C at {_fmt(stage.position_mm)}; state {stage.state} (run "
+                      f"`tactile-studio stage --rig {args.rig} unlock` to move again)", file=sys.stderr)
+                return 130
             print(f"at {_fmt(stage.position_mm)}")
         elif args.action == "home":
             try:

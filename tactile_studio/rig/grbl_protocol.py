@@ -65,18 +65,31 @@ ERROR_CODES: dict[int, str] = {
     38: "the tool number is greater than the maximum supported value",
 }
 
-# ALARM:N, from the GRBL 1.1 alarm code table (shortened wording).
+# ALARM:N, from the GRBL 1.1 alarm code table (doc/csv/alarm_codes_en_US.csv, shortened), with
+# what GRBL 1.1 then needs: 1 and 2 are critical ("[MSG:Reset to continue]", interface.md).
 ALARM_CODES: dict[int, str] = {
-    1: "hard limit triggered; machine position is likely lost, re-homing is recommended",
-    2: "soft limit: a motion target exceeds the machine travel; position retained, the alarm may be unlocked",
-    3: "reset while in motion; position may be lost, re-homing is recommended",
-    4: "probe fail: the probe is not in the expected initial state",
+    1: "hard limit triggered; machine position is likely lost due to the sudden halt, re-homing is highly "
+       "recommended (GRBL halts until a reset, then $X or $H)",
+    2: "soft limit: a G-code motion target exceeds the machine travel; machine position retained (GRBL halts "
+       "until a reset; after it the alarm may be safely unlocked)",
+    3: "reset while in motion; machine position is likely lost due to the sudden halt, re-homing is highly "
+       "recommended",
+    4: "probe fail: the probe is not in the expected initial state before the probe cycle",
     5: "probe fail: the probe did not contact the workpiece within the programmed travel",
-    6: "homing fail: reset during the homing cycle",
-    7: "homing fail: the safety door was opened during homing",
-    8: "homing fail: pull-off did not clear the limit switch; increase $27 or check wiring",
-    9: "homing fail: no limit switch found within the search distance; check $130-$132 and wiring",
+    6: "homing fail: the active homing cycle was reset",
+    7: "homing fail: the safety door was opened during the homing cycle",
+    8: "homing fail: the pull-off travel did not clear the limit switch; increase the pull-off ($27) or check "
+       "the wiring",
+    9: "homing fail: no limit switch found within the search distance; increase the max travel ($130-$132), "
+       "decrease the pull-off ($27), or check the wiring",
+    10: "homing fail: the second switch of a dual axis did not trigger within the search distance after the first",
 }
+# GRBL 1.1 halts on these until a soft reset: no status reports, every line ignored (interface.md:
+# "Only hard or soft limit errors send this message immediately after the ALARM:x code").
+ALARM_CRITICAL = frozenset({1, 2})
+ALARM_POSITION_LOST = frozenset({1, 3})  # the steps stopped dead: the position may be off
+ALARM_HOMING_FAILED = frozenset({6, 7, 8, 9, 10})  # these, and 3, come with GRBL's own reset (a banner follows)
+MSG_RESET_TO_CONTINUE = "Reset to continue"
 
 # The $$ settings this driver reads, with units (settings.md).
 SETTING_NAMES: dict[int, str] = {
@@ -101,6 +114,15 @@ MACHINE_STATES = ("Idle", "Run", "Hold", "Jog", "Alarm", "Door", "Check", "Home"
 
 _BANNER = re.compile(r"^(Grbl|GrblHAL|grblHAL)\s+(\d+)\.(\d+)([a-zA-Z]?)\b(.*)$")
 _SETTING = re.compile(r"^\$(\d+)=(.*)$")
+
+
+def unlock_note(code: int | None) -> str | None:
+    """What to tell the user when an ``ALARM:code`` is unlocked; None where nothing was lost."""
+    if code in ALARM_POSITION_LOST:
+        return f"the position may be lost after ALARM:{code}; home() when you can"
+    if code in ALARM_HOMING_FAILED:
+        return f"homing did not finish (ALARM:{code}); the machine is not homed, positions may be off"
+    return None
 
 
 def error_text(code: int) -> str:
@@ -201,6 +223,22 @@ def parse_status(text: str) -> StatusReport:
         feed=feed,
         fields=fields,
     )
+
+
+_BUILD_VERSION = re.compile(r"^VER:\s*(?:(Grbl|GrblHAL|grblHAL)\s+)?(\d+)\.(\d+)([a-zA-Z]?)")
+
+
+def build_info_banner(value: str) -> Banner | None:
+    """The firmware version from ``$I``'s ``[VER:1.1h.20190830:]`` (the value inside the brackets).
+
+    Used when GRBL answered ``?`` at once and printed no welcome message (it did not reboot).
+    """
+    match = _BUILD_VERSION.match(value.strip())
+    if not match:
+        return None
+    name, major, minor, letter = match.groups()
+    return Banner(firmware=name or "Grbl", major=int(major), minor=int(minor), letter=letter,
+                  text=f"Grbl {major}.{minor}{letter} ({value.strip()})")
 
 
 def parse_line(line: str) -> Message:
@@ -318,3 +356,29 @@ def move_time_s(delta_mm, *, feed_mm_min: float, settings: dict[int, float]) -> 
         accel = settings.get(120 + i, 10.0)
         times.append(step_time_s(length, feed_mm_min=feed_mm_min, max_rate_mm_min=rate, accel_mm_s2=accel))
     return max(times) if times else 0.0
+
+
+# Machine states by what a stop may do next. A reset in a moving state gives ALARM:3 (6 while
+# homing); in a state at rest it keeps the position (realtime_cmds.md, "0x18").
+def is_moving(status: StatusReport) -> bool:
+    """Whether the steppers may be running: a jog, a run, homing, a hold still decelerating
+    (``Hold:1``), a door parking or restoring (``Door:2``, ``Door:3``)."""
+    if status.state in ("Jog", "Run", "Home"):
+        return True
+    if status.state == "Hold":
+        return status.substate != 0
+    if status.state == "Door":
+        return status.substate in (2, 3)
+    return False
+
+
+def stop_time_s(speed_mm_min: float | None, settings: dict[int, float]) -> float:
+    """A conservative time for GRBL to decelerate to rest: the speed (or, unknown, the fastest
+    ``$110-$112`` max rate) over the lowest ``$120-$122`` acceleration, s."""
+    rates = [settings.get(110 + i) for i in range(3)]
+    known_rates = [r for r in rates if r is not None and r > 0]
+    if speed_mm_min is None or not math.isfinite(speed_mm_min) or speed_mm_min < 0:
+        speed_mm_min = max(known_rates) if known_rates else 0.0
+    accels = [settings.get(120 + i, 10.0) for i in range(3)]  # GRBL's default is 10 mm/s^2
+    accel = min(a for a in accels if a > 0) if any(a > 0 for a in accels) else 10.0
+    return speed_mm_min / 60.0 / accel

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_studio.errors import ConfigError, DeviceNotConnectedError, TactileStudioError
+from tactile_studio.errors import ConfigError, DeviceNotConnectedError, StageInterruptedError, TactileStudioError
 from tactile_studio.rig import Rig, open_rig
 from tactile_studio.rig.base import AXES, finite_vector
 from tactile_studio.rig.contact import contact_test, guarded_stage, lower_until_contact
@@ -434,6 +434,8 @@ class StudioState:
                     self.notify("Unlocked", "the stage accepts moves again", "success")
         except NotImplementedError:
             self.notify("No homing", "this stage has no homing cycle", "warning")
+        except StageInterruptedError as exc:  # a hold, a cancel or an alarm ended the move short
+            self.notify("Stopped short", f"{exc}. Press Unlock to move again", "error")
         except TactileStudioError as exc:
             self.notify("Stage", str(exc), "warning")
         except Exception as exc:  # a driver fault must not kill the motion worker

@@ -1,16 +1,28 @@
 """A fake GRBL 1.1 board on a pseudo-terminal, behaving as the GRBL 1.1 documents say.
 
 The driver opens ``FakeGrbl.port`` (a symlink to the pty's slave end) with pyserial, so
-its own serial code runs unchanged. The fake thread serves the master end:
+its own serial code runs unchanged. The fake thread serves the master end and holds no
+slave end itself, so it sees when the driver opens or closes the port (the pty hangs up):
 
 - real-time bytes ``?`` ``!`` ``~`` 0x18 0x85 are picked out of the stream at once;
-- lines answer ``ok`` / ``error:N``; ``$$`` prints settings; ``$X``, ``$H``, ``$J=``;
-- jogs follow a trapezoidal profile from the feed, ``$11x`` max rates and ``$12x``
-  accelerations, so a status report goes Idle -> Jog -> Idle in real time; a jog queued
-  behind one in the same direction blends into it (the planner's junction at full speed);
-- ``error:15`` for jog targets outside its own soft limits ([-$13x, 0], when ``$20=1``);
-- a soft reset while moving gives ``ALARM:3``, the banner and the unlock reminder;
-- :meth:`unplug` makes the port vanish, :meth:`replug` brings a new one at the same path.
+- lines answer ``ok`` / ``error:N``; ``$$`` and ``$I`` print settings and build info
+  (``Idle`` or ``Alarm`` only); ``$X``, ``$H``, ``$J=``, and ``G0``/``G1`` moves (``Run``);
+- motions follow a trapezoidal profile from the feed, ``$11x`` max rates and ``$12x``
+  accelerations, in real time; a jog queued behind one in the same direction blends into it;
+- ``!`` during a jog decelerates at ``$12x`` and cancels it (back to ``Idle``, as 0x85 does);
+  during a ``Run`` it decelerates (``Hold:1``), then waits in ``Hold:0`` until ``~``; when
+  ``Idle`` it holds at once (``Hold:0``);
+- a soft reset while moving (a jog, a run, ``Hold:1``, homing) gives ``ALARM:3`` (``ALARM:6``
+  while homing), then the banner; at rest (``Idle``, ``Hold:0``) it keeps the position;
+- ``error:15`` for jog targets outside its own soft limits ([-$13x, 0], when ``$20=1``),
+  ``ALARM:2`` for a ``G1`` there; ``ALARM:1`` and ``ALARM:2`` are critical: ``[MSG:Reset to
+  continue]``, then nothing but a soft reset is heard (no status reports, lines dropped);
+- homing failures (``ALARM:8``/``9``) reset the board themselves: alarm, banner, reminder;
+- the board either keeps running when the port opens (most USB-serial boards, network
+  bridges) or reboots then (``reboot_on_open``: an Arduino's DTR reset), silent while it boots;
+- :meth:`unplug` makes the port vanish, :meth:`replug` brings a new one at the same path;
+  :meth:`press_feed_hold`, :meth:`press_reset` and :meth:`trigger_alarm` are the machine's
+  own buttons and switches; ``drop_reports`` loses the next status reports.
 """
 
 from __future__ import annotations
@@ -32,6 +44,7 @@ DEFAULT_SETTINGS: dict[int, float] = {
     130: 200.0, 131: 200.0, 132: 50.0,
 }
 REALTIME = {ord("?"), ord("!"), ord("~"), 0x18, 0x85}
+CRITICAL_ALARMS = (1, 2)  # hard and soft limit: "[MSG:Reset to continue]" (interface.md)
 _WORD = re.compile(r"([A-Z])([-+]?[0-9]*\.?[0-9]+)")
 
 
@@ -81,29 +94,46 @@ class FakeGrbl:
         link_path: where to put the symlink to the pty (a tmp_path file).
         settings: overrides of :data:`DEFAULT_SETTINGS`.
         version: the banner's version, e.g. ``"1.1h"`` (``"0.9j"`` to test refusal).
-        start_in_alarm: start (and reset) into Alarm with the unlock reminder, as with homing lock.
+        start_in_alarm: start (and reboot) into Alarm with the unlock reminder, as with homing lock.
         garbage: answer everything with noise and never a banner (a wrong device or baud rate).
         silent: never answer at all.
         wco: the work coordinate offset, reported with ``WPos`` when ``$10=0``.
         homing_time_s: how long ``$H`` takes.
+        reboot_on_open: reboot whenever the port is opened (an Arduino's DTR reset), silent
+            for ``boot_time_s``, then the banner; otherwise the board keeps running, quiet.
+        fail_homing: end every ``$H`` with this homing alarm (8: pull-off, 9: no switch found).
+        ignores_stops: a broken board whose feed hold and jog cancel do nothing (only a reset stops it).
     """
 
     def __init__(self, link_path, *, settings=None, version="1.1h", start_in_alarm=False, garbage=False,
-                 silent=False, wco=(0.0, 0.0, 0.0), homing_time_s=0.2):
+                 silent=False, wco=(0.0, 0.0, 0.0), homing_time_s=0.2, reboot_on_open=False, boot_time_s=0.3,
+                 fail_homing=None, ignores_stops=False):
         self.link_path = str(link_path)
         self.settings = dict(DEFAULT_SETTINGS)
         self.settings.update(settings or {})
         self.version, self.garbage, self.silent = version, garbage, silent
         self.wco, self.homing_time_s = tuple(wco), homing_time_s
+        self.reboot_on_open, self.boot_time_s, self.fail_homing = reboot_on_open, boot_time_s, fail_homing
+        self.start_in_alarm, self.ignores_stops = start_in_alarm, ignores_stops
         self.state = "Alarm" if start_in_alarm else "Idle"
         self.substate: int | None = None
         self.pos = [0.0, 0.0, 0.0]  # machine position, mm
         self.motion: Motion | None = None
-        self.queue: list[tuple[list[float], float]] = []  # queued jog targets (machine mm) and feeds
+        self.motion_feed = 0.0  # mm/min of the running motion
+        self.queue: list[tuple[list[float], float]] = []  # queued targets (machine mm) and feeds
+        self.held: tuple[list[float], float] | None = None  # a run's target, waiting in Hold for '~'
+        self.relative = False  # G90 / G91 for G-code moves
         self.homing_until: float | None = None
+        self.booting_until: float | None = None
+        self.critical = False  # after ALARM:1/2: deaf to all but a soft reset
+        self.cancelling = False  # a jog cancel (or a hold of a jog) is ramping down
+        self.drop_reports = 0  # the next this many '?' go unanswered (a lost report)
         self.lines: list[str] = []  # every line received, for assertions
         self.realtime: list[int] = []  # every real-time byte received
+        self.sent: list[str] = []  # every line sent back
         self.jogs_started = 0
+        self.opens = 0  # how often the port was opened
+        self.port_open = False
         self._reports = 0
         self._lock = threading.Lock()
         self._links = 0  # counts unplug/replug: the serving loop drops a half-read line across them
@@ -120,18 +150,20 @@ class FakeGrbl:
         return self.link_path
 
     def _open_pty(self) -> None:
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        name = os.ttyname(slave)
+        os.close(slave)  # held by nobody: the master hangs up until the driver opens the slave
         if os.path.lexists(self.link_path):
             os.unlink(self.link_path)
-        os.symlink(os.ttyname(self.slave), self.link_path)
+        os.symlink(name, self.link_path)
+        self.port_open = False
 
     def unplug(self) -> None:
         """The USB cable is pulled: the pty goes away under the driver."""
         with self._lock:
             self._links += 1
             master, self.master = self.master, None
-            os.close(self.slave)
             os.close(master)
             os.unlink(self.link_path)
 
@@ -141,7 +173,7 @@ class FakeGrbl:
             self._links += 1
             self._open_pty()
             if reset:
-                self.motion, self.queue, self.pos = None, [], [0.0, 0.0, 0.0]
+                self._power_up()
 
     def close(self) -> None:
         self._stop.set()
@@ -149,11 +181,10 @@ class FakeGrbl:
             self._thread.join(timeout=2.0)
         with self._lock:
             if self.master is not None:
-                for fd in (self.master, self.slave):
-                    try:
-                        os.close(fd)
-                    except OSError:
-                        pass
+                try:
+                    os.close(self.master)
+                except OSError:
+                    pass
                 self.master = None
         if os.path.lexists(self.link_path):
             os.unlink(self.link_path)
@@ -166,10 +197,31 @@ class FakeGrbl:
 
     def _send(self, text: str) -> None:
         if self.master is not None and not self.silent:
+            self.sent.append(text)
             try:
                 os.write(self.master, (text + "\r\n").encode("ascii"))
             except OSError:
                 pass
+
+    # ------------------------------------------------------------- the machine's own buttons
+    def press_feed_hold(self) -> None:
+        """The feed-hold button on the machine (the same as ``!``, not on the serial line)."""
+        with self._lock:
+            self._realtime(ord("!"))
+
+    def press_reset(self) -> None:
+        """The reset button on the machine (the same as 0x18, not on the serial line)."""
+        with self._lock:
+            self._reset(time.monotonic())
+
+    def trigger_alarm(self, code: int) -> None:
+        """A limit switch (1), or another alarm: motion stops dead, then as GRBL 1.1 reports it."""
+        with self._lock:
+            now = time.monotonic()
+            self._tick(now)
+            self.motion, self.queue, self.held, self.homing_until = None, [], None, None
+            self.cancelling = False
+            self._alarm(code)
 
     # ------------------------------------------------------------- main loop
     def _serve(self) -> None:
@@ -182,24 +234,39 @@ class FakeGrbl:
                 time.sleep(0.005)
                 continue
             try:
-                ready, _, _ = select.select([fd], [], [], 0.002)
-            except OSError:  # closed under us by unplug()
-                ready = []
+                poller = select.poll()
+                poller.register(fd, select.POLLIN)
+                events = poller.poll(2)
+            except (OSError, ValueError):  # closed under us by unplug()
+                events = []
                 time.sleep(0.005)
+            hung_up = any(ev & select.POLLHUP for _, ev in events)
             with self._lock:
                 # unplug() and replug() close and reopen the pty, and the new one may get the old
-                # fd number: read only under the lock and only from the link seen at select(), and
+                # fd number: read only under the lock and only from the link seen at poll(), and
                 # drop a half-read line when the cable changed (its bytes are gone with the cable).
                 data = b""
+                now = time.monotonic()
                 if link != self._links:
                     link = self._links
                     line.clear()
-                elif ready and fd == self.master:
-                    try:
-                        data = os.read(fd, 1024)
-                    except OSError:
-                        data = b""
+                elif fd == self.master:
+                    if hung_up:
+                        self.port_open = False
+                    else:
+                        if not self.port_open:
+                            self.port_open = True
+                            self.opens += 1
+                            if self.reboot_on_open:
+                                self._power_up(booting=True)
+                        if any(ev & select.POLLIN for _, ev in events):
+                            try:
+                                data = os.read(fd, 1024)
+                            except OSError:
+                                data = b""
                 for byte in data:
+                    if self.booting_until is not None:
+                        continue  # the bootloader hears nothing of it
                     if self.garbage:
                         self._send("\x7f\x13 ?=#@ garbled")
                     elif byte in REALTIME:
@@ -210,15 +277,34 @@ class FakeGrbl:
                             text = line.decode("ascii", errors="replace").strip()
                             line.clear()
                             self.lines.append(text)
-                            self._line(text)
+                            if not self.critical:  # lines sent during a critical alarm are lost
+                                self._line(text)
                     else:
                         line.append(byte)
                     prev = byte
-                self._tick(time.monotonic())
+                self._tick(now)
+            if hung_up:
+                time.sleep(0.005)  # poll() returns at once while nobody has the port open
+
+    def _power_up(self, *, booting: bool = False) -> None:
+        self.motion, self.queue, self.held, self.pos = None, [], None, [0.0, 0.0, 0.0]
+        self.homing_until, self.critical, self.relative, self.cancelling = None, False, False, False
+        self.state, self.substate = ("Alarm" if self.start_in_alarm else "Idle"), None
+        self._reports = 0
+        self.booting_until = time.monotonic() + self.boot_time_s if booting else None
 
     def _tick(self, now: float) -> None:
+        if self.booting_until is not None and now >= self.booting_until:
+            self.booting_until = None
+            self._banner()
         if self.homing_until is not None and now >= self.homing_until:
             self.homing_until = None
+            if self.fail_homing:
+                self._send(f"ALARM:{self.fail_homing}")
+                self._send("ok")
+                self.state = "Alarm"
+                self._banner()  # a homing failure resets GRBL itself
+                return
             pull = -float(self.settings[27])
             self.pos, self.state = [pull, pull, pull], "Idle"
             self._send("ok")
@@ -226,33 +312,69 @@ class FakeGrbl:
             self.pos = self.motion.position(now)
             if self.motion.done(now):
                 self.motion = None
-                if self.queue:
-                    self._start(*self.queue.pop(0), now)
-                elif self.state == "Jog":
+                if self.cancelling:
+                    self.cancelling, self.queue = False, []
+                if self.state == "Hold":
+                    self.substate = 0  # hold complete: ready to resume with '~'
+                elif self.queue:
+                    self._start(*self.queue.pop(0), now, state=self.state)
+                elif self.state in ("Jog", "Run"):
                     self.state = "Idle"
+
+    def _banner(self) -> None:
+        self._reports = 0
+        self._send(f"Grbl {self.version} ['$' for help]")
+        if self.state == "Alarm":
+            self._send("[MSG:'$H'|'$X' to unlock]")
+
+    def _alarm(self, code: int) -> None:
+        self.state, self.substate = "Alarm", None
+        self.critical = code in CRITICAL_ALARMS
+        self._send(f"ALARM:{code}")
+        if self.critical:
+            self._send("[MSG:Reset to continue]")
 
     # ------------------------------------------------------------- real-time commands
     def _realtime(self, byte: int) -> None:
         now = time.monotonic()
         self._tick(now)
+        if self.critical and byte != 0x18:
+            return  # a critical alarm answers nothing, not even '?', until a reset
+        if self.ignores_stops and byte in (ord("!"), 0x85):
+            return
         if byte == ord("?"):
-            if self.homing_until is None:  # no reports during homing
+            if self.drop_reports > 0:
+                self.drop_reports -= 1
+            elif self.homing_until is None:  # no reports during homing
                 self._send(self._report(now))
-        elif byte in (ord("!"), 0x85):
+        elif byte == ord("!"):
             if self.state == "Jog" and self.motion is not None:
-                self._decelerate(now)  # jog cancel: decelerate, flush, back to Idle
-            elif byte == ord("!") and self.state == "Idle":
+                self._decelerate(now)  # any hold cancels a jog: decelerate, flush, back to Idle
+            elif self.state == "Run" and self.motion is not None:
+                self.held = (self.motion_target(), self.motion_feed)
+                self._decelerate(now)
+                self.state, self.substate = "Hold", 1
+            elif self.state in ("Idle", "Run"):
                 self.state, self.substate = "Hold", 0
+        elif byte == 0x85:
+            if self.state == "Jog" and self.motion is not None:
+                self._decelerate(now)
         elif byte == ord("~"):
-            if self.state == "Hold":
+            if self.state == "Hold" and self.substate == 0:
                 self.state, self.substate = "Idle", None
+                if self.held is not None:
+                    target, feed = self.held
+                    self.held = None
+                    self._start(target, feed, now, state="Run")
         elif byte == 0x18:
             self._reset(now)
 
     def _decelerate(self, now: float) -> None:
         m = self.motion
         _, v = m.s_v(now)
-        self.queue.clear()
+        if self.state == "Jog":
+            self.queue.clear()
+            self.cancelling = True  # jogs sent until it is at rest are flushed with the planner
         self.motion = Motion(m.position(now), m.unit, 0.0, v, v, m.a, now, decel_only=True)
 
     def _reset(self, now: float) -> None:
@@ -260,20 +382,18 @@ class FakeGrbl:
         if self.homing_until is not None:
             alarm = 6
         elif self.motion is not None and self.motion.s_v(now)[1] > 0:
-            alarm = 3
+            alarm = 3  # Jog, Run, or Hold:1 still decelerating
         if self.motion is not None:
             self.pos = self.motion.position(now)
-        self.motion, self.queue, self.homing_until = None, [], None
+        self.motion, self.queue, self.held, self.homing_until = None, [], None, None
+        self.critical = self.cancelling = False
         if alarm is not None:
             self._send(f"ALARM:{alarm}")
             self.state = "Alarm"
         elif self.state != "Alarm":
-            self.state = "Idle"
+            self.state = "Idle"  # an alarm survives a reset; Hold, Jog and Run do not
         self.substate = None
-        self._reports = 0
-        self._send(f"Grbl {self.version} ['$' for help]")
-        if self.state == "Alarm":
-            self._send("[MSG:'$H'|'$X' to unlock]")
+        self._banner()
 
     def _report(self, now: float) -> str:
         state = self.state if self.substate is None else f"{self.state}:{self.substate}"
@@ -294,16 +414,21 @@ class FakeGrbl:
         cmd = text.replace(" ", "").upper()
         if self.homing_until is not None:
             return  # GRBL does not read lines while homing; the host waits for $H's ok
+        at_rest = self.state in ("Idle", "Alarm")
         if cmd == "":
             self._send("ok")
-        elif cmd == "$$":
-            if self.state not in ("Idle", "Alarm"):
+        elif cmd in ("$$", "$I"):
+            if not at_rest:
                 self._send("error:8")
-                return
-            for key in sorted(self.settings):
-                value = self.settings[key]
-                self._send(f"${key}={value:.3f}" if isinstance(value, float) else f"${key}={value}")
-            self._send("ok")
+            elif cmd == "$I":
+                self._send(f"[VER:{self.version}.20190830:]")
+                self._send("[OPT:V,15,128]")
+                self._send("ok")
+            else:
+                for key in sorted(self.settings):
+                    value = self.settings[key]
+                    self._send(f"${key}={value:.3f}" if isinstance(value, float) else f"${key}={value}")
+                self._send("ok")
         elif cmd == "$X":
             if self.state == "Alarm":
                 self.state = "Idle"
@@ -312,15 +437,11 @@ class FakeGrbl:
         elif cmd == "$H":
             if not self.settings[22]:
                 self._send("error:5")
-            elif self.state not in ("Idle", "Alarm"):
+            elif not at_rest:
                 self._send("error:8")
             else:
                 self.state = "Home"
                 self.homing_until = time.monotonic() + self.homing_time_s
-        elif cmd == "$I":
-            self._send(f"[VER:{self.version}.20190830:]")
-            self._send("[OPT:V,15,128]")
-            self._send("ok")
         elif cmd.startswith("$J="):
             self._jog(cmd[3:])
         elif re.fullmatch(r"\$\d+=[-+0-9.]+", cmd):
@@ -335,9 +456,34 @@ class FakeGrbl:
         elif self.state in ("Alarm", "Jog"):
             self._send("error:9")  # G-code is locked out during alarm or jog (G4 P0 included)
         elif re.fullmatch(r"(G21|G90|G91|G4P[0-9.]+)+", cmd):
+            self.relative = "G91" in cmd or (self.relative and "G90" not in cmd)
             self._send("ok")
+        elif re.fullmatch(r"G[01]([XYZF][-+]?[0-9.]+)+", cmd):
+            self._gcode_move(cmd)
         else:
             self._send("error:20")
+
+    def _gcode_move(self, cmd: str) -> None:
+        """``G0``/``G1`` in work coordinates: a ``Run``; a target beyond the soft limits is ALARM:2."""
+        words = dict(_WORD.findall(cmd[2:]))
+        feed = float(words["F"]) if "F" in words else (self.settings[110] if cmd[1] == "0" else None)
+        if not feed or feed <= 0:
+            self._send("error:22")
+            return
+        base = self.queue[-1][0] if self.queue else (self.motion_target() if self.motion else self.pos)
+        target = list(base)
+        for i, axis in enumerate("XYZ"):
+            if axis in words:
+                target[i] = base[i] + float(words[axis]) if self.relative else float(words[axis]) + self.wco[i]
+        if int(self.settings[20]) and not self._inside(target):
+            self.motion, self.queue = None, []
+            self._alarm(2)  # no 'ok': GRBL halts in the critical alarm before answering
+            return
+        self._queue_or_start(target, feed, time.monotonic(), state="Run")
+        self._send("ok")
+
+    def _inside(self, target) -> bool:
+        return all(-float(self.settings[130 + i]) - 1e-9 <= target[i] <= 1e-9 for i in range(3))
 
     def _jog(self, body: str) -> None:
         if self.state not in ("Idle", "Jog"):
@@ -385,20 +531,20 @@ class FakeGrbl:
                     target[i] = base[i] + value
                 else:
                     target[i] = value + (0.0 if machine else self.wco[i])
-        if int(self.settings[20]):
-            for i in range(3):
-                if not (-float(self.settings[130 + i]) - 1e-9 <= target[i] <= 1e-9):
-                    self._send("error:15")
-                    return
-        feed_mm_min = feed * scale
-        now = time.monotonic()
+        if int(self.settings[20]) and not self._inside(target):
+            self._send("error:15")
+            return
+        if not self.cancelling:  # planned, then flushed when a jog cancel ends (GRBL's plan_reset)
+            self._queue_or_start(target, feed * scale, time.monotonic(), state="Jog")
+        self._send("ok")
+
+    def _queue_or_start(self, target, feed_mm_min: float, now: float, *, state: str) -> None:
         if self.motion is None:
-            self._start(target, feed_mm_min, now)
-        elif not self.queue and self._continues(target, now):
+            self._start(target, feed_mm_min, now, state=state)
+        elif not self.queue and state == "Jog" and self._continues(target, now):
             self._blend(target, feed_mm_min, now)
         else:
             self.queue.append((target, feed_mm_min))
-        self._send("ok")
 
     def _continues(self, target, now: float) -> bool:
         """Whether ``target`` lies straight ahead of the running jog (so the planner blends it in)."""
@@ -414,6 +560,7 @@ class FakeGrbl:
         length = math.sqrt(sum((t - p) ** 2 for t, p in zip(target, here, strict=True)))
         vmax = self._vmax(m.unit, feed_mm_min)
         self.motion = Motion(here, m.unit, length, min(v, vmax), vmax, m.a, now)
+        self.motion_feed = feed_mm_min
 
     def _vmax(self, unit, feed_mm_min: float) -> float:
         """The feed, capped by each axis's ``$11x`` max rate, mm/s."""
@@ -427,7 +574,7 @@ class FakeGrbl:
         m = self.motion
         return [p + u * m.length for p, u in zip(m.p0, m.unit, strict=True)]
 
-    def _start(self, target, feed_mm_min: float, now: float) -> None:
+    def _start(self, target, feed_mm_min: float, now: float, *, state: str = "Jog") -> None:
         delta = [t - p for t, p in zip(target, self.pos, strict=True)]
         length = math.sqrt(sum(d * d for d in delta))
         if length < 1e-6:
@@ -438,5 +585,7 @@ class FakeGrbl:
             if abs(u) > 1e-12:
                 accel = min(accel, self.settings[120 + i] / abs(u))
         self.motion = Motion(self.pos, unit, length, 0.0, self._vmax(unit, feed_mm_min), accel, now)
-        self.state = "Jog"
-        self.jogs_started += 1
+        self.motion_feed = feed_mm_min
+        self.state, self.substate = state, None
+        if state == "Jog":
+            self.jogs_started += 1
