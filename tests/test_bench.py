@@ -189,3 +189,29 @@ def test_bench_refuses_a_model_of_another_task(tmp_path, capsys):
     assert main(["bench", "--task", "ball", "--model", "die", "--episodes", "1", "--out", str(tmp_path / "b")]) != 0
     assert "trained on the 'die' task" in capsys.readouterr().err
     assert not (tmp_path / "b" / "results.json").exists()
+
+
+def test_bench_stick_goals_can_need_a_lift_and_press_again():
+    from tactile_studio.bench.goals import GoalConfig, default_repositions, make_goal
+
+    with open_rig("sim:stick:bench", seed=0) as bench, open_rig("sim:stick:ideal", seed=0) as ideal:
+        assert default_repositions(bench) == (0, 1) and default_repositions(ideal) == (0, 0)
+        cfg = GoalConfig(moves=(0, 0), repositions=(1, 1), reposition_xy_mm=4.0)
+        goal = make_goal(bench, np.random.default_rng(3), goal_cfg=cfg)
+    # pressed, lifted, moved up to 4 mm per axis, pressed again, no drag: the imprint moved, the stick is upright
+    moved = np.subtract(goal.truth["centroid_mm"], goal.start_truth["centroid_mm"])
+    assert 0.5 < np.linalg.norm(moved) < 4.0 * np.sqrt(2) + 0.5, moved
+    assert np.abs(goal.truth["stick_deflection_deg"]).max() < 1.0
+
+
+def test_the_ablation_runs_each_effect_alone_and_writes_its_table(tmp_path):
+    from tactile_studio.bench.ablation import COLUMNS, run_ablation
+
+    base = BenchConfig(episodes=1, run=RunConfig(steps=2), controllers=("centroid",))
+    table = run_ablation(["ball"], base, tmp_path, load=None)
+    assert list(table["ball"]) == list(COLUMNS)
+    assert all(isinstance(v["centroid"]["median_l2_mm"], float) for v in table["ball"].values())
+    text = (tmp_path / "ablation.md").read_text()
+    assert "| ball | centroid baseline" in text and json.loads((tmp_path / "ablation.json").read_text()) == table
+    with pytest.raises(ConfigError, match="effects"):
+        BenchConfig(level="ideal", effects=("gel",))

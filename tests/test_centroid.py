@@ -6,6 +6,9 @@ import pytest
 from tactile_studio.bench.tune_centroid import CentroidScore, default_grid, tune_centroid
 from tactile_studio.control import Observation
 from tactile_studio.control.centroid import (
+    BENCH_TASK_GAINS,
+    BENCH_TASK_STEPS,
+    GAIN_GRID,
     STEP_GRID,
     TASK_GAINS,
     TASK_STEPS,
@@ -66,12 +69,14 @@ def test_fixed_step_has_the_same_length_far_and_near_and_stops_in_the_deadband()
 
 
 def test_config_modes_and_task_constants():
-    for task in ("ball", "stick", "die"):
-        fixed = CentroidConfig.for_task(task)
-        assert fixed.mode == "fixed" and (fixed.sign, fixed.step_mm) == TASK_STEPS[task]
-        assert fixed.step_mm in STEP_GRID
-        prop = CentroidConfig.for_task(task, mode="proportional")
-        assert prop.gain_mm_per_px == TASK_GAINS[task]
+    for level, steps, gains in (("ideal", TASK_STEPS, TASK_GAINS), ("bench", BENCH_TASK_STEPS, BENCH_TASK_GAINS)):
+        for task in ("ball", "stick", "die"):
+            fixed = CentroidConfig.for_task(task, level=level)
+            assert fixed.mode == "fixed" and (fixed.sign, fixed.step_mm) == steps[task]
+            assert fixed.step_mm in STEP_GRID
+            prop = CentroidConfig.for_task(task, mode="proportional", level=level)
+            assert prop.gain_mm_per_px == gains[task] and prop.gain_mm_per_px in GAIN_GRID
+    assert CentroidConfig.for_task("die") == CentroidConfig.for_task("die", level="bench")  # the default level
     assert CentroidConfig.for_task("ball", step_mm=2.0).step_mm == 2.0
     assert TASK_STEPS["ball"][0] < 0 and TASK_GAINS["ball"] < 0  # the ball's contact moves against the sensor
     for bad in ({"mode": "pid"}, {"sign": 0}, {"sign": 2}, {"step_mm": 0.0}, {"step_mm": float("nan")}):

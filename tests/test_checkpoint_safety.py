@@ -15,6 +15,7 @@ from tactile_studio.model.checkpoint import (
     CHECKPOINT_VERSION,
     KIND,
     bundled_model_path,
+    bundled_task,
     export_model,
     load_predictor,
     read_checkpoint,
@@ -97,7 +98,7 @@ def test_checkpoints_we_write_hold_only_plain_data(tmp_path):
 @pytest.mark.parametrize("name", BUNDLED)
 def test_bundled_models_hold_only_plain_data(name):
     payload = torch.load(bundled_model_path(name), map_location="cpu", weights_only=True)
-    assert payload["task"] == name and payload["training"] is None
+    assert payload["task"] == bundled_task(name) and payload["training"] is None
     assert all(v.dtype in (torch.float16, torch.int64) for v in payload["state_dict"].values())
 
 

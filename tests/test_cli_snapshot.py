@@ -45,6 +45,6 @@ def test_bench_rig_prints_figures():
     done = subprocess.run([sys.executable, "-m", "tactile_studio.cli", "bench-rig", "--task", "ball", "--steps", "20"],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    row = [line for line in done.stdout.splitlines() if line.startswith("ball")][0]
-    steps_per_s = float(row.split()[1])
-    assert steps_per_s > 0
+    rows = {line.split()[1]: line.split() for line in done.stdout.splitlines() if line.startswith("ball")}
+    assert set(rows) == {"bench", "ideal"}  # both levels, side by side
+    assert all(float(row[2]) > 0 for row in rows.values())

@@ -58,7 +58,7 @@ def test_protocol_on_each_task(tmp_path, task, steps):
 
 def test_ball_and_stick_stay_in_contact_throughout(tmp_path):
     for task in ("ball", "stick"):
-        collect(f"sim:{task}", tmp_path / task, CollectConfig(episodes=3, seed=0))
+        collect(f"sim:{task}:ideal", tmp_path / task, CollectConfig(episodes=3, seed=0))
         for ep in arrays_of(tmp_path / task).values():
             assert ep["contact"].all(), task
 

@@ -284,7 +284,7 @@ def test_a_downward_jog_into_the_ball_stops_at_the_limit():
 def test_a_sideways_drag_that_tips_the_die_stops_and_lifts(direction_deg):
     # Unguarded, this 6 mm drag of a die pressed to 2.9 N tips it onto an edge: 18 N (0 deg), 52 N (90 deg).
     seen = []
-    with open_rig("sim:die", seed=0) as rig:
+    with open_rig("sim:die:ideal", seed=0) as rig:  # on the bench's dice mat this drag slides the die instead
         rig.press(0.8)
         guard = sim_guard(rig, 6.0, seen)
         here = guard.position_mm
@@ -304,7 +304,7 @@ def test_a_sideways_drag_that_tips_the_die_stops_and_lifts(direction_deg):
 def test_die_collection_never_records_more_than_the_limit(tmp_path):
     # Before the guard checked during moves, every die episode recorded 9.7-14 N.
     cfg = CollectConfig(episodes=3, seed=0)
-    collect("sim:die", tmp_path, cfg)
+    collect("sim:die:ideal", tmp_path, cfg)  # the level whose die tips hardest under a drag
     store = EpisodeStore(tmp_path)
     forces = np.concatenate([store.read(i).optional["force"] for i in store.indices()])
     # The force is recorded in the same physics state the guard last checked (< limit), so the

@@ -154,7 +154,7 @@ def test_feeds_are_checked_and_capped():
 
 @pytest.fixture
 def sim():
-    rig = open_rig("sim:ball")
+    rig = open_rig("sim:ball:ideal")  # jog mechanics; the gel relaxes on the bench level
     rig.world.config.realtime = True  # as in the studio: a jog takes wall-clock time
     yield rig
     rig.close()

@@ -9,7 +9,7 @@ import torch
 
 from tactile_studio.data.collect import CollectConfig, collect
 from tactile_studio.errors import ConfigError, RecordingError
-from tactile_studio.model.checkpoint import BUNDLED, bundled_model_path, load_predictor, save_checkpoint
+from tactile_studio.model.checkpoint import BUNDLED, bundled_model_path, bundled_task, load_predictor, save_checkpoint
 from tactile_studio.model.predictor import CONFIGS, TactilePredictor, config_for
 from tactile_studio.model.train import TrainConfig, learning_rate, train
 
@@ -131,7 +131,7 @@ def test_bundled_models_load_and_predict(name):
     path = bundled_model_path(name)
     if not path.exists():
         pytest.skip(f"{path} not built yet")
-    model = load_predictor(name, task=name)
+    model = load_predictor(name, task=bundled_task(name))
     c = model.context_frames
     with torch.no_grad():
         out = model.predict(torch.rand(2, c, 3, 48, 64), torch.zeros(2, c - 1 + 15, 3))

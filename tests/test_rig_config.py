@@ -37,7 +37,7 @@ def device(tmp_path):
 def fake_sim(monkeypatch):
     opened = []
 
-    def open_sim(task, seed):
+    def open_sim(task, level, seed):
         opened.append(FakeSimRig(task))
         return opened[-1]
 

@@ -41,7 +41,7 @@ def test_run_directory_round_trip(tmp_path, mpc_record):
     run_dir = write_run(tmp_path / "runs" / "r1", mpc_record)
     assert sorted(p.name for p in run_dir.iterdir()) == ["arrays.npz", "goal.png", "goal_model.png", "run.json"]
     back = read_run(run_dir)
-    assert back.controller == "mpc" and back.rig == "sim:ball" and back.steps == 3
+    assert back.controller == "mpc" and back.rig == "sim:ball:bench" and back.steps == 3
     np.testing.assert_array_equal(back.goal, mpc_record.goal)
     assert back.goal_model.shape == (48, 64, 3)
     for name, arr in mpc_record.arrays.items():

@@ -1,4 +1,5 @@
-"""The simulated rig behaves like the bench: what rolls, springs back, tips over, presses in."""
+"""The simulated rig's ideal level behaves like a bench: what rolls, springs back, tips over,
+presses in. (What the bench level adds on top: tests/test_sim_bench.py.)"""
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ def image_centroid_mm(rig) -> np.ndarray:
 
 @pytest.mark.parametrize("direction", [(1.0, 0.0), (0.0, 1.0), (-0.7071, 0.7071)])
 def test_ball_rolls_opposite_to_the_sensor_at_half_its_speed(direction):
-    with open_rig("sim:ball", seed=1) as rig:
+    with open_rig("sim:ball:ideal", seed=1) as rig:
         rig.press(0.8)
         before_img, before_true = image_centroid_mm(rig), rig.ground_truth().contact_centroid_mm
         d = 2.0 * np.asarray(direction)
@@ -36,7 +37,7 @@ def test_ball_rolls_opposite_to_the_sensor_at_half_its_speed(direction):
 
 
 def test_ball_drifts_back_to_the_middle_after_lifting():
-    with open_rig("sim:ball", seed=2) as rig:
+    with open_rig("sim:ball:ideal", seed=2) as rig:
         rig.press(0.8)
         for _ in range(3):
             rig.stage.move_by(-3.0, 0.0, 0.0)
@@ -48,7 +49,7 @@ def test_ball_drifts_back_to_the_middle_after_lifting():
 
 
 def test_stick_deflects_when_dragged_and_springs_back_after_a_lift():
-    with open_rig("sim:stick", seed=0) as rig:
+    with open_rig("sim:stick:ideal", seed=0) as rig:
         rig.press(0.8)
         for _ in range(2):
             rig.stage.move_by(2.0, 0.0, 0.0)
@@ -62,7 +63,7 @@ def test_stick_deflects_when_dragged_and_springs_back_after_a_lift():
 
 
 def test_stick_deflection_is_bounded_by_its_range():
-    with open_rig("sim:stick", seed=0) as rig:
+    with open_rig("sim:stick:ideal", seed=0) as rig:
         rig.press(1.2)
         for _ in range(4):
             rig.stage.move_by(0.0, -3.0, 0.0)
@@ -70,7 +71,7 @@ def test_stick_deflection_is_bounded_by_its_range():
 
 
 def test_die_rolls_to_a_neighbouring_face_and_reset_restores_the_start_face():
-    with open_rig("sim:die", seed=0) as rig:
+    with open_rig("sim:die:ideal", seed=0) as rig:
         task = rig.world.task
         start = rig.ground_truth().die_top_face
         assert start == task.start_face
@@ -88,7 +89,7 @@ def test_die_rolls_to_a_neighbouring_face_and_reset_restores_the_start_face():
 
 
 def test_die_faces_are_numbered_once_with_opposites_summing_to_21():
-    with open_rig("sim:die") as rig:
+    with open_rig("sim:die:ideal") as rig:
         task = rig.world.task
         assert sorted(task.numbers) == list(range(1, 21))
         for i, n in enumerate(task.normals):
@@ -96,7 +97,7 @@ def test_die_faces_are_numbered_once_with_opposites_summing_to_21():
             assert task.numbers[i] + task.numbers[j] == 21
 
 
-@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+@pytest.mark.parametrize("spec", ["sim:ball:ideal", "sim:stick:ideal", "sim:die:ideal"])
 def test_deeper_press_gives_larger_contact_area_and_force(spec):
     readings = []
     for depth in (0.3, 0.9):
@@ -108,7 +109,7 @@ def test_deeper_press_gives_larger_contact_area_and_force(spec):
     assert deep.contact_area_mm2 > shallow.contact_area_mm2 > 0.0
 
 
-@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+@pytest.mark.parametrize("spec", ["sim:ball:ideal", "sim:stick:ideal", "sim:die:ideal"])
 def test_typical_presses_indent_a_third_to_one_and_a_half_mm_at_half_to_five_newtons(spec):
     with open_rig(spec, seed=0) as rig:
         rig.press(0.8)
@@ -117,7 +118,7 @@ def test_typical_presses_indent_a_third_to_one_and_a_half_mm_at_half_to_five_new
     assert 0.5 <= truth.force_n <= 5.0
 
 
-@pytest.mark.parametrize("spec", ["sim:ball", "sim:stick", "sim:die"])
+@pytest.mark.parametrize("spec", ["sim:ball:ideal", "sim:stick:ideal", "sim:die:ideal"])
 def test_without_contact_the_image_is_the_background_within_the_noise(spec):
     with open_rig(spec, seed=0) as rig:
         assert rig.ground_truth().force_n == 0.0
@@ -127,7 +128,7 @@ def test_without_contact_the_image_is_the_background_within_the_noise(spec):
         assert diff.std() < 1.5 * noise + 0.5
 
 
-@pytest.mark.parametrize("spec", ["sim:ball", "sim:die"])
+@pytest.mark.parametrize("spec", ["sim:ball:ideal", "sim:die:ideal"])
 def test_the_same_seed_gives_the_same_frames(spec):
     def run(seed):
         with open_rig(spec, seed=seed) as rig:
@@ -147,7 +148,7 @@ def test_the_same_seed_gives_the_same_frames(spec):
 
 
 def test_resets_are_seeded_and_vary():
-    with open_rig("sim:ball", seed=0) as rig:
+    with open_rig("sim:ball:ideal", seed=0) as rig:
         rig.reset(seed=11)
         first = rig.ground_truth().object_pos_mm
         rig.reset(seed=11)
@@ -165,9 +166,9 @@ def test_an_episode_depends_only_on_its_reset_seed_not_on_the_history():
         rig.stage.move_by(3.0, 1.0, 0.0)
         return rig.sensor.read(), rig.ground_truth().object_pos_mm
 
-    with open_rig("sim:die", seed=0) as fresh:
+    with open_rig("sim:die:ideal", seed=0) as fresh:
         a, pa = episode(fresh)
-    with open_rig("sim:die", seed=5) as used:
+    with open_rig("sim:die:ideal", seed=5) as used:
         used.press(1.0)
         used.stage.move_by(-4.0, 2.0, 0.0)
         b, pb = episode(used)
@@ -184,7 +185,7 @@ def test_the_tasks_pixel_grid_and_the_optics_grid_agree():
     assert np.allclose(grid.x_mm, x_mm[0], atol=1e-5) and np.allclose(grid.y_mm, y_mm[:, 0], atol=1e-5)
 
 
-@pytest.mark.parametrize("spec", ["sim:ball", "sim:die"])
+@pytest.mark.parametrize("spec", ["sim:ball:ideal", "sim:die:ideal"])
 def test_the_gel_bottoms_out_at_its_3_mm_travel(spec):
     with open_rig(spec, seed=0) as rig:
         rig.press(0.0)

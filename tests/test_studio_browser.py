@@ -175,7 +175,7 @@ def test_capture_goal_adds_it_to_the_gallery(studio, page):
     goals = studio.state.goals_dir
     assert (goals / "goal-001.png").is_file() and (goals / "goal-001_48x64.png").is_file()
     meta = json.loads((goals / "goal-001.json").read_text())
-    assert meta["name"] == "goal-001" and meta["rig"] == "sim:ball" and len(meta["position_mm"]) == 3
+    assert meta["name"] == "goal-001" and meta["rig"] == "sim:ball:bench" and len(meta["position_mm"]) == 3
     assert meta["time"]
     shot(page, "studio_goals.png")
     page.get_by_label("Difference to background").check()

@@ -3,7 +3,9 @@
 From a reset, the sensor presses into the object as at the start of a run, then makes a
 few random in-contact moves (the data's action distribution, shorter steps) to reach a
 random reachable configuration; the frame there is the goal image, and the simulator's
-ground truth there scores the runs. A goal is re-drawn (from the same generator) when its
+ground truth there scores the runs. On the bench level half the stick's goals also lift
+off, move and press again before more moves (the paper's Fig. 3), so reaching them takes
+a lift. A goal is re-drawn (from the same generator) when its
 contact is too close to the edge of the gel to be seen whole, or, for the die, when the
 moves left the start face on top (a goal the die already satisfies tests nothing).
 """
@@ -27,7 +29,12 @@ class GoalConfig:
     move_xy_mm: float = 4.0  # +- per move in x and y (the data allow 6; shorter keeps the contact in view)
     edge_margin_mm: float = 3.0  # the goal's contact centroid stays this far inside the field of view
     field_half_mm: tuple[float, float] = (16.0, 12.0)  # half the gel's field of view (x, y), sim sensor
-    attempts: int = 20
+    attempts: int = 200  # the bench die turns a face in about one short goal of ten (ideal: most)
+    # Lift-reposition-press cycles inside a goal (press, deflect, lift, reposition, press,
+    # deflect: the paper's Fig. 3), drawn from this inclusive range. None: the rig's default,
+    # (0, 1) for the stick on the bench level (half its goals need a lift), else (0, 0).
+    repositions: tuple[int, int] | None = None
+    reposition_xy_mm: float = 4.0  # +- in x and y, while lifted
 
 
 @dataclass
@@ -50,15 +57,25 @@ def make_goal(rig: Rig, rng: np.random.Generator, *, goal_cfg: GoalConfig | None
         session = RigSession(rig, rc)
         session.start(rng)
         start_truth = truth_dict(rig.ground_truth())
-        for _ in range(int(rng.integers(gc.moves[0], gc.moves[1] + 1))):
-            xy = rng.uniform(-gc.move_xy_mm, gc.move_xy_mm, size=2)
-            session.band.update(rig.force_n(), session.in_contact())
-            session.move(np.array([*xy, rng.uniform(-rc.action_z_mm, rc.action_z_mm)]))
+        lo, hi = gc.repositions if gc.repositions is not None else default_repositions(rig)
+        cycles = 1 + (int(rng.integers(lo, hi + 1)) if hi > lo else lo)  # no draw where there is no choice
+        for cycle in range(cycles):
+            if cycle:
+                session.reposition(rng.uniform(-gc.reposition_xy_mm, gc.reposition_xy_mm, size=2), rng)
+            for _ in range(int(rng.integers(gc.moves[0], gc.moves[1] + 1))):
+                xy = rng.uniform(-gc.move_xy_mm, gc.move_xy_mm, size=2)
+                session.band.update(rig.force_n(), session.in_contact())
+                session.move(np.array([*xy, rng.uniform(-rc.action_z_mm, rc.action_z_mm)]))
         image, truth = rig.sensor.read(), truth_dict(rig.ground_truth())
         session.lift()
         if _acceptable(truth, start_truth, gc):
             return Goal(image=image, truth=truth, start_truth=start_truth, attempts=attempt)
     raise RecordingError(f"no acceptable goal on {rig.spec} in {gc.attempts} attempts (contact lost or at the edge)")
+
+
+def default_repositions(rig: Rig) -> tuple[int, int]:
+    """How many lift-reposition-press cycles a goal on ``rig`` may take (see GoalConfig)."""
+    return (0, 1) if rig.task == "stick" and getattr(rig, "level", None) == "bench" else (0, 0)
 
 
 def _acceptable(truth: dict, start_truth: dict, gc: GoalConfig) -> bool:

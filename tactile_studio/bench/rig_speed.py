@@ -13,12 +13,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tactile_studio.rig import open_rig, to_model_image
+from tactile_studio.rig import open_rig, sim_spec, to_model_image
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 
 
 @dataclass(frozen=True)
 class RigSpeed:
     task: str
+    level: str
     steps: int
     median_step_s: float
     median_physics_s: float
@@ -32,33 +34,51 @@ class RigSpeed:
         return 1.0 / self.median_step_s
 
 
-def measure_rig_speed(task: str, *, steps: int = 300, seed: int = 0, max_step_mm: float = 6.0) -> RigSpeed:
-    """Time ``steps`` random in-contact control steps on ``sim:<task>``, single-threaded."""
+def measure_rig_speed(task: str, *, level: str = DEFAULT_LEVEL, steps: int = 300, seed: int = 0,
+                      max_step_mm: float = 6.0) -> RigSpeed:
+    """Time ``steps`` random in-contact control steps on ``sim:<task>:<level>``, single-threaded."""
+    return measure_rig_speeds(task, levels=(level,), steps=steps, seed=seed, max_step_mm=max_step_mm)[0]
+
+
+def measure_rig_speeds(task: str, *, levels: tuple[str, ...] = LEVELS, steps: int = 300, seed: int = 0,
+                       max_step_mm: float = 6.0) -> list[RigSpeed]:
+    """Time ``steps`` random in-contact control steps of ``task`` at each level, single-threaded.
+
+    The levels take turns step by step (the same random targets, relative to each rig's own
+    contact height), so a shared machine's load falls on all of them alike: compare their
+    medians as ratios.
+    """
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed)
-    with open_rig(f"sim:{task}", seed=seed) as rig:
-        rig.press(0.8)
-        stage = rig.stage
-        z_contact = float(stage.position_mm[2])
-        limits = stage.limits
-        step_s, physics_s, render_s, moved = [], [], [], []
+    rigs = [open_rig(sim_spec(task, level), seed=seed) for level in levels]
+    try:
+        z_contact = []
+        for rig in rigs:
+            rig.press(0.8)
+            z_contact.append(float(rig.stage.position_mm[2]))
+        times = [{"step": [], "physics": [], "render": [], "moved": []} for _ in rigs]
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
-            here = stage.position_mm
             delta = np.array([*rng.uniform(-max_step_mm, max_step_mm, size=2), rng.uniform(-0.5, 0.5)])
-            target = limits.clip(here + delta)
-            target[2] = np.clip(target[2], z_contact - 0.7, z_contact + 0.3)
-            t0 = time.perf_counter()
-            stage.move_to(*target)
-            t1 = time.perf_counter()
-            frame = rig.sensor.read()
-            to_model_image(frame)
-            t2 = time.perf_counter()
-            step_s.append(t2 - t0)
-            physics_s.append(t1 - t0)
-            render_s.append(t2 - t1)
-            moved.append(float(np.linalg.norm(target - here)))
-        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    return RigSpeed(task=task, steps=steps, median_step_s=float(np.median(step_s)),
-                    median_physics_s=float(np.median(physics_s)), median_render_s=float(np.median(render_s)),
-                    cpu_per_wall=cpu / wall, mean_move_mm=float(np.mean(moved)))
+            for rig, z0, t in zip(rigs, z_contact, times, strict=True):
+                stage = rig.stage
+                here = stage.position_mm
+                target = stage.limits.clip(here + delta)
+                target[2] = np.clip(target[2], z0 - 0.7, z0 + 0.3)
+                t0 = time.perf_counter()
+                stage.move_to(*target)
+                t1 = time.perf_counter()
+                to_model_image(rig.sensor.read())
+                t2 = time.perf_counter()
+                t["step"].append(t2 - t0)
+                t["physics"].append(t1 - t0)
+                t["render"].append(t2 - t1)
+                t["moved"].append(float(np.linalg.norm(target - here)))
+        cpu_per_wall = (time.process_time() - cpu0) / (time.perf_counter() - wall0)
+    finally:
+        for rig in rigs:
+            rig.close()
+    return [RigSpeed(task=task, level=level, steps=steps, median_step_s=float(np.median(t["step"])),
+                     median_physics_s=float(np.median(t["physics"])), median_render_s=float(np.median(t["render"])),
+                     cpu_per_wall=cpu_per_wall, mean_move_mm=float(np.mean(t["moved"])))
+            for level, t in zip(levels, times, strict=True)]

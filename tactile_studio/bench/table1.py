@@ -41,7 +41,9 @@ from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, wr
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
-from tactile_studio.rig import SIM_TASKS, open_rig
+from tactile_studio.model.checkpoint import bundled_name
+from tactile_studio.rig import SIM_TASKS, open_rig, sim_spec
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS, BenchEffects
 
 CONTROLLERS = ("mpc", "mpc_plus", "centroid", "centroid_p")
 MPC_CONTROLLERS = ("mpc", "mpc_plus")
@@ -59,6 +61,8 @@ class BenchConfig:
     """One task's benchmark."""
 
     task: str = "ball"
+    level: str = DEFAULT_LEVEL  # the simulator level (tactile_studio.rig.sim.bench)
+    effects: tuple[str, ...] | None = None  # bench level: only these effects on (the ablation); None: all
     episodes: int = 30  # the paper: 30 trials per task
     seed: int = 0
     controllers: tuple[str, ...] = CONTROLLERS
@@ -73,6 +77,11 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.task not in SIM_TASKS:
             raise ConfigError(f"BenchConfig.task must be one of {', '.join(SIM_TASKS)}, got {self.task!r}")
+        if self.level not in LEVELS:
+            raise ConfigError(f"BenchConfig.level must be one of {', '.join(LEVELS)}, got {self.level!r}")
+        if self.effects is not None and (self.level != "bench" or set(self.effects) - set(EFFECTS)):
+            raise ConfigError(f"BenchConfig.effects: some of {', '.join(EFFECTS)} on the bench level, "
+                              f"got {self.effects!r} on {self.level!r}")
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ConfigError(f"BenchConfig.episodes must be a positive integer, got {self.episodes!r}")
         bad = set(self.controllers) - set(CONTROLLERS)
@@ -113,12 +122,21 @@ def centroid_config(name: str, cfg: BenchConfig) -> CentroidConfig:
     if name == "centroid":
         step = cfg.centroid_step_mm
         over = {} if step is None else {"sign": 1 if step > 0 else -1, "step_mm": abs(step)}
-        return CentroidConfig.for_task(cfg.task, mode="fixed", **over)
+        return CentroidConfig.for_task(cfg.task, mode="fixed", level=cfg.level, **over)
     if name == "centroid_p":
         gain = cfg.centroid_gain_mm_per_px
         over = {} if gain is None else {"gain_mm_per_px": gain}
-        return CentroidConfig.for_task(cfg.task, mode="proportional", **over)
+        return CentroidConfig.for_task(cfg.task, mode="proportional", level=cfg.level, **over)
     raise ConfigError(f"no centroid controller named {name!r}")
+
+
+def open_bench_rig(cfg: BenchConfig):
+    """The benchmark's rig: ``sim:<task>:<level>``, or the bench level with only ``cfg.effects``."""
+    if cfg.effects is None:
+        return open_rig(sim_spec(cfg.task, cfg.level), seed=cfg.seed)
+    from tactile_studio.rig.sim.rig import open_sim_rig
+
+    return open_sim_rig(cfg.task, level="bench", seed=cfg.seed, effects=BenchEffects(enabled=frozenset(cfg.effects)))
 
 
 def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: str = "",
@@ -131,7 +149,7 @@ def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: s
     out = None if out_dir is None else Path(out_dir)
     per: dict[str, list[dict]] = {c: [] for c in cfg.controllers}
     replan: dict[str, list[float]] = {c: [] for c in cfg.controllers if c in MPC_CONTROLLERS}
-    with open_rig(f"sim:{cfg.task}", seed=cfg.seed) as rig:
+    with open_bench_rig(cfg) as rig:
         for i in range(cfg.episodes):
             goal = make_goal(rig, np.random.default_rng([cfg.seed, i, 0]), goal_cfg=cfg.goals, run_cfg=cfg.run)
             for name in cfg.controllers:
@@ -184,7 +202,9 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
     by_controller = {name: _replan_summary(v) for name, v in replan.items()}
     main = by_controller.get("mpc") or by_controller.get("mpc_plus") or _replan_summary([])
     return {
-        "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "model": model_name,
+        "task": cfg.task, "level": cfg.level, "rig": sim_spec(cfg.task, cfg.level),
+        "effects": None if cfg.effects is None else list(cfg.effects), "episodes": cfg.episodes,
+        "seed": cfg.seed, "model": model_name,
         "controllers": controllers,
         "replan_s": main,
         "replan_s_by_controller": by_controller,
@@ -240,6 +260,9 @@ def table_markdown(all_results: list[dict]) -> str:
         lines.append("")
         lines.append("The proportional centroid controller (step = gain x centroid error) is a stronger baseline "
                      "than the paper's (a fixed, tuned step length along the error); it is not in the paper.")
+    levels = sorted({r.get("level", "ideal") for r in all_results})
+    lines.append("")
+    lines.append(f"Simulator level: {', '.join(levels)}.")
     lines.append("")
     lines.append("| task | controller | median L2 [mm] | p90 L2 [mm] | median MSE | episodes |")
     lines.append("|---|---|---|---|---|---|")
@@ -276,7 +299,8 @@ def write_outputs(out: Path, all_results: list[dict]) -> None:
 
 def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str, str], object] | None,
               model: str | None = None, progress: Progress | None = None) -> list[dict]:
-    """Run several tasks; ``load(name_or_path, task)`` gives each task's predictor (default name: the task).
+    """Run several tasks; ``load(name_or_path, task)`` gives each task's predictor (default: the
+    task's bundled model for the level, :func:`~tactile_studio.model.checkpoint.bundled_name`).
 
     One task writes into ``out_dir``; several write into ``out_dir/<task>/`` each, plus a
     combined ``out_dir/table1.md``.
@@ -285,7 +309,7 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
     results = []
     for task in tasks:
         cfg = replace(base, task=task)
-        name = model or task
+        name = model or bundled_name(task, cfg.level)
         wants_model = any(c in MPC_CONTROLLERS for c in cfg.controllers)
         predictor = load(name, task) if (wants_model and load is not None) else None
         folder = out if len(tasks) == 1 else out / task

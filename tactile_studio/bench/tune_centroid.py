@@ -28,7 +28,8 @@ from tactile_studio.bench.table1 import median_or_none
 from tactile_studio.control.centroid import GAIN_GRID, MODES, STEP_GRID, CentroidConfig, CentroidController
 from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.errors import ConfigError
-from tactile_studio.rig import open_rig
+from tactile_studio.rig import open_rig, sim_spec
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL
 
 TUNE_SALT = 7919  # keeps the tuning goals disjoint from the benchmark's [seed, i, k] streams
 
@@ -63,7 +64,7 @@ def default_grid(mode: str) -> tuple[float, ...]:
     raise ConfigError(f"the centroid mode must be one of {', '.join(MODES)}, got {mode!r}")
 
 
-def tune_centroid(task: str, *, mode: str = "fixed", episodes: int = 10, seed: int = 0,
+def tune_centroid(task: str, *, mode: str = "fixed", level: str = DEFAULT_LEVEL, episodes: int = 10, seed: int = 0,
                   grid: Sequence[float] | None = None, run_cfg: RunConfig | None = None,
                   goal_cfg: GoalConfig | None = None,
                   progress: Callable[[CentroidScore], None] | None = None) -> tuple[CentroidScore, list[CentroidScore]]:
@@ -77,7 +78,7 @@ def tune_centroid(task: str, *, mode: str = "fixed", episodes: int = 10, seed: i
         raise ConfigError(f"the tuning grid must be non-empty and without zeros, got {values!r}")
     rc = run_cfg or RunConfig()
     scores = []
-    with open_rig(f"sim:{task}", seed=seed) as rig:
+    with open_rig(sim_spec(task, level), seed=seed) as rig:
         goals = [make_goal(rig, np.random.default_rng([TUNE_SALT, seed, i, 0]), goal_cfg=goal_cfg, run_cfg=rc)
                  for i in range(episodes)]
         for value in values:

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from tactile_studio.errors import ConfigError
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 
 TASKS = ("ball", "stick", "die")
 
@@ -23,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "under runs/.",
     )
     p.add_argument("--task", choices=[*TASKS, "all"], default="ball")
+    p.add_argument("--level", choices=LEVELS, default=DEFAULT_LEVEL,
+                   help=f"the simulator level (default {DEFAULT_LEVEL}; ideal: the first, easier rig)")
     p.add_argument("--episodes", type=int, default=30, help="trials per task (default 30, as the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="output directory (must not exist yet)")
@@ -47,6 +50,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tune-centroid", action="store_true",
                    help="instead: grid-search the baseline's step length (fixed) and/or gain (proportional) "
                    "on held-out goals and print the scores")
+    p.add_argument("--ablation", action="store_true",
+                   help="the bench level with one effect at a time (and none, and all) on --episodes held-out "
+                        "goals per task: what each effect does to --controllers (writes ablation.md)")
     p.add_argument("--tune-mode", choices=("fixed", "proportional", "both"), default="both",
                    help="with --tune-centroid: which centroid mode to tune (default both)")
     p.set_defaults(func=run)
@@ -69,7 +75,7 @@ def _config(args: argparse.Namespace):
     if args.no_offset_correction:
         plus["offset_correction"] = False
     controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
-    return BenchConfig(task="ball", episodes=args.episodes, seed=args.seed, controllers=controllers,
+    return BenchConfig(task="ball", level=args.level, episodes=args.episodes, seed=args.seed, controllers=controllers,
                        run=RunConfig(steps=args.steps), mpc=mpc, plus=plus)
 
 
@@ -79,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
     tasks = list(TASKS) if args.task == "all" else [args.task]
     if args.tune_centroid:
         return _tune(args, tasks)
+    if args.ablation:
+        return _ablation(args, tasks)
     from tactile_studio.bench.table1 import load_model, run_bench, table_markdown
     from tactile_studio.control.mpc import set_threads
 
@@ -111,6 +119,22 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ablation(args: argparse.Namespace, tasks: list[str]) -> int:
+    from tactile_studio.bench.ablation import ablation_markdown, run_ablation
+    from tactile_studio.bench.table1 import load_model
+    from tactile_studio.control.mpc import set_threads
+
+    if args.out.exists() and any(args.out.iterdir()):
+        raise ConfigError(f"{args.out} already holds files; choose a new --out")
+    set_threads(args.threads)
+    base = _config(args)
+    table = run_ablation(tasks, base, args.out, load=load_model,
+                         progress=lambda task, name: print(f"{task}: {name} done", flush=True))
+    print(ablation_markdown(table, base.controllers))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _tune(args: argparse.Namespace, tasks: list[str]) -> int:
     import json
 
@@ -129,7 +153,7 @@ def _tune(args: argparse.Namespace, tasks: list[str]) -> int:
     for task in tasks:
         for mode in modes:
             print(f"{task} ({mode}): {unit[mode]}  median L2 [mm]  median MSE  success", flush=True)
-            best, scores = tune_centroid(task, mode=mode, episodes=args.episodes, seed=args.seed,
+            best, scores = tune_centroid(task, mode=mode, level=args.level, episodes=args.episodes, seed=args.seed,
                                          run_cfg=RunConfig(steps=args.steps), progress=show)
             print(f"{task} ({mode}): best {unit[mode]} {best.value:+.2f}", flush=True)
             report.setdefault(task, {})[mode] = {"best": best.value, "scores": [dataclasses.asdict(s) for s in scores]}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from tactile_studio.rig import SIM_TASKS
+from tactile_studio.rig.sim.bench import LEVELS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,19 +16,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         "240x320 render and the 48x64 image) on one core and print the medians.",
     )
     p.add_argument("--task", choices=[*SIM_TASKS, "all"], default="all")
+    p.add_argument("--level", choices=[*LEVELS, "both"], default="both",
+                   help="the simulator level (default: both, side by side in one run)")
     p.add_argument("--steps", type=int, default=300, help="steps per task (default 300)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from tactile_studio.bench.rig_speed import measure_rig_speed
+    from tactile_studio.bench.rig_speed import measure_rig_speeds
 
     tasks = SIM_TASKS if args.task == "all" else (args.task,)
-    print(f"{'task':6} {'steps/s':>8} {'step ms':>8} {'physics ms':>11} {'render ms':>10} {'mean move mm':>13} {'cpu/wall':>9}")
+    levels = LEVELS if args.level == "both" else (args.level,)
+    print(f"{'task':6} {'level':6} {'steps/s':>8} {'step ms':>8} {'physics ms':>11} {'render ms':>10} {'mean move mm':>13} {'cpu/wall':>9}")
     for task in tasks:
-        r = measure_rig_speed(task, steps=args.steps, seed=args.seed)
-        print(f"{r.task:6} {r.steps_per_s:8.0f} {r.median_step_s * 1e3:8.2f} {r.median_physics_s * 1e3:11.2f} "
-              f"{r.median_render_s * 1e3:10.2f} {r.mean_move_mm:13.2f} {r.cpu_per_wall:9.2f}")
-    print("medians over the steps; one step = move + physics + 240x320 render + 48x64 image")
+        for r in measure_rig_speeds(task, levels=levels, steps=args.steps, seed=args.seed):
+            print(f"{r.task:6} {r.level:6} {r.steps_per_s:8.0f} {r.median_step_s * 1e3:8.2f} "
+                  f"{r.median_physics_s * 1e3:11.2f} {r.median_render_s * 1e3:10.2f} {r.mean_move_mm:13.2f} "
+                  f"{r.cpu_per_wall:9.2f}")
+    print("medians over the steps; one step = move + physics + 240x320 render + 48x64 image; "
+          "the levels take turns step by step")
     return 0

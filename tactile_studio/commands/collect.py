@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "repeat) with an image every step, lift, save; repeat. Ctrl-C stops cleanly: every "
         "episode already written stays, and --resume continues.",
     )
-    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die | path/to/rig.toml")
+    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die (add :ideal or :bench; default bench) | path/to/rig.toml")
     p.add_argument("--episodes", type=int, required=True, help="episodes the dataset should hold")
     p.add_argument("--out", type=Path, required=True, help="dataset directory, e.g. recordings/datasets/ball")
     p.add_argument("--workers", type=int, default=1, help="parallel collector processes (simulated rigs)")

@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the controller act for --steps steps toward the goal image, and write a run directory "
         "(goal, frames, actions, predictions, costs, timings, metrics).",
     )
-    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die | path/to/rig.toml")
+    p.add_argument("--rig", default="sim:ball", help="sim:ball | sim:stick | sim:die (add :ideal or :bench; default bench) | path/to/rig.toml")
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
@@ -63,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def build_controller(args: argparse.Namespace, task: str | None):
+def build_controller(args: argparse.Namespace, task: str | None, level: str | None = None):
     """The controller the arguments ask for."""
 
     import numpy as np
@@ -74,12 +74,12 @@ def build_controller(args: argparse.Namespace, task: str | None):
 
     if args.controller in ("centroid", "centroid_p"):
         mode = "fixed" if args.controller == "centroid" else "proportional"
-        return CentroidController(CentroidConfig.for_task(task, mode=mode))
-    from tactile_studio.model.checkpoint import load_predictor
+        return CentroidController(CentroidConfig.for_task(task, mode=mode, level=level))
+    from tactile_studio.model.checkpoint import bundled_name, load_predictor
     from tactile_studio.rig import MODEL_SIZE
 
     # The rig's task: a model trained on another object is refused, not run silently.
-    predictor = load_predictor(args.model or task or "ball", task=task, image_size=MODEL_SIZE)
+    predictor = load_predictor(args.model or bundled_name(task or "ball", level), task=task, image_size=MODEL_SIZE)
     base = MPCConfig(**MPC_PLUS) if args.controller == "mpc_plus" else MPCConfig()
     config = base.overridden(
         warm_start=args.warm_start or None, refine_steps=args.refine_steps, action_penalty=args.action_penalty,
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         goal, warning = goal_from_file(args.goal, rig.sensor.native_size)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
-        controller = build_controller(args, rig.task)
+        controller = build_controller(args, rig.task, getattr(rig, "level", None))
         if args.controller == "mpc":
             print(f"torch threads: {set_threads(args.threads)}")
 

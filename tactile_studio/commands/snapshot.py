@@ -18,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Reset the rig, press the sensor into the object, optionally make a few "
         "moves, and save the sensor's frame to a PNG so you can look at it.",
     )
-    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick or sim:die (default sim:ball)")
+    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick or sim:die, optionally :ideal or :bench (default sim:ball, at the bench level)")
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
     p.add_argument("--press", type=float, default=0.8, metavar="MM",
                    help="how far to press in past first contact, mm (default 0.8; 0 = just touching)")
@@ -50,13 +50,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() != ".png":
         raise ConfigError(f"--out must be a .png file, got {str(args.out)!r}")
     if args.background is not None:
-        from tactile_studio.rig.factory import SIM_SPECS
+        from tactile_studio.rig.factory import SIM_SPECS, parse_sim_spec
         from tactile_studio.rig.sim.optics import OpticsConfig
         from tactile_studio.rig.sim.rig import open_sim_rig
 
-        if args.rig not in SIM_SPECS:
+        sim = parse_sim_spec(args.rig)
+        if sim is None:
             raise ConfigError(f"--background applies to simulated rigs ({', '.join(SIM_SPECS)}), not {args.rig!r}")
-        rig_cm = open_sim_rig(args.rig.split(":", 1)[1], seed=args.seed,
+        rig_cm = open_sim_rig(sim[0], level=sim[1], seed=args.seed,
                               optics=OpticsConfig(background_path=str(args.background)))
     else:
         rig_cm = open_rig(args.rig, seed=args.seed)

@@ -14,7 +14,7 @@ def add_options(p: argparse.ArgumentParser, *, prefix: str = "") -> None:
     p.add_argument("--host", dest=f"{prefix}host", metavar="HOST", default="127.0.0.1",
                    help="interface to listen on (default 127.0.0.1; 0.0.0.0 lets your whole network move the stage)")
     p.add_argument("--rig", dest=f"{prefix}rig", metavar="RIG", default="sim:ball",
-                   help="sim:ball | sim:stick | sim:die | path/to/rig.toml (default sim:ball)")
+                   help="sim:ball | sim:stick | sim:die, optionally :ideal or :bench (the default) | path/to/rig.toml (default sim:ball)")
     p.add_argument("--workspace", dest=f"{prefix}workspace", metavar="DIR", type=Path, default=Path("recordings"),
                    help="folder for goals/, datasets/, models/, runs/ (default recordings/)")
     p.add_argument("--allow-origin", dest=f"{prefix}allow_origin", metavar="URL", action="append", default=None,

@@ -41,6 +41,7 @@ from tactile_studio.control import ControlStep, Observation
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import pressure_centroid_px, to_model_image
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL
 
 MODES = ("fixed", "proportional")
 # mode="fixed": (sign, step length in mm) per task, from the grid on held-out goals
@@ -52,6 +53,12 @@ STEP_GRID = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)  # mm, tried with both sig
 # from the grid on held-out goals (docs/control.md).
 TASK_GAINS = {"ball": -1.0, "stick": -0.5, "die": -0.25}
 GAIN_GRID = (-2.0, -1.5, -1.0, -0.75, -0.5, -0.25, 0.25, 0.5, 1.0)  # what --tune-centroid tries
+# Tuned per simulator level: the bench level's by the same search on its own held-out goals
+# (`tactile-studio bench --tune-centroid --task all --level bench`, docs/control.md).
+BENCH_TASK_STEPS: dict[str, tuple[int, float]] = {"ball": (-1, 0.5), "stick": (-1, 0.5), "die": (-1, 2.0)}
+BENCH_TASK_GAINS: dict[str, float] = {"ball": -1.0, "stick": -0.25, "die": -0.25}
+LEVEL_TASK_STEPS = {"ideal": TASK_STEPS, "bench": BENCH_TASK_STEPS}
+LEVEL_TASK_GAINS = {"ideal": TASK_GAINS, "bench": BENCH_TASK_GAINS}
 NAMES = {"fixed": "centroid", "proportional": "centroid_p"}  # the controller's name in runs and the benchmark
 
 
@@ -85,13 +92,18 @@ class CentroidConfig:
             raise ConfigError(f"CentroidConfig.floor_frac must be in [0, 1), got {self.floor_frac!r}")
 
     @classmethod
-    def for_task(cls, task: str | None, mode: str = "fixed", **overrides) -> CentroidConfig:
-        """The tuned config of a task (ball, stick, die) in ``mode``; unknown tasks get the ball's."""
+    def for_task(cls, task: str | None, mode: str = "fixed", *, level: str | None = None,
+                 **overrides) -> CentroidConfig:
+        """The tuned config of a task (ball, stick, die) in ``mode``, tuned on the simulator
+        ``level`` (default: the default level, the closer to hardware); unknown tasks get the ball's."""
+        level = level or DEFAULT_LEVEL
         if mode == "fixed":
-            sign, step = TASK_STEPS.get(task or "", TASK_STEPS["ball"])
+            steps = LEVEL_TASK_STEPS[level]
+            sign, step = steps.get(task or "", steps["ball"])
             tuned = {"sign": sign, "step_mm": step}
         else:
-            tuned = {"gain_mm_per_px": TASK_GAINS.get(task or "", TASK_GAINS["ball"])}
+            gains = LEVEL_TASK_GAINS[level]
+            tuned = {"gain_mm_per_px": gains.get(task or "", gains["ball"])}
         return cls(mode=mode, **{**tuned, **overrides})
 
     @property

@@ -184,6 +184,18 @@ class RigSession:
         start = rig.start_mm if rig.start_mm is not None else np.asarray(self.stage.position_mm, dtype=float)
         jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
         self.stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
+        self._press(rng)
+
+    def reposition(self, offset_xy_mm, rng: np.random.Generator) -> None:
+        """Lift off, move by ``offset_xy_mm`` above the object, press until contact and deeper
+        (how a stick is deflected another way: the paper's Fig. 3)."""
+        self.lift()
+        here = np.asarray(self.stage.position_mm, dtype=float)
+        self.stage.move_to(*self.stage.limits.clip(here + np.array([*offset_xy_mm, 0.0])))
+        self._press(rng)
+
+    def _press(self, rng: np.random.Generator) -> None:
+        cfg, limits = self.cfg, self.stage.limits
         z_contact = press_to_contact(self.stage, self.in_contact, cfg)
         self.band = DepthBand(z_contact, cfg, limits.z_mm, guard=self.stage)
         target = np.asarray(self.stage.position_mm, dtype=float).copy()

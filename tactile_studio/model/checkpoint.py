@@ -30,7 +30,19 @@ from tactile_studio.model.predictor import PredictorConfig, TactilePredictor
 CHECKPOINT_VERSION = 1
 KIND = "tactile-studio predictor"
 BUNDLED_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
-BUNDLED = ("ball", "stick", "die")
+# The shipped models: one per task trained on the bench level (named by the task) and the
+# earlier ones, trained on the ideal level (``<task>-ideal``).
+BUNDLED = ("ball", "stick", "die", "ball-ideal", "stick-ideal", "die-ideal")
+
+
+def bundled_name(task: str, level: str | None = None) -> str:
+    """The bundled model for ``task`` on a simulator ``level`` (default and hardware: bench)."""
+    return f"{task}-ideal" if level == "ideal" else task
+
+
+def bundled_task(name: str) -> str:
+    """The task a bundled model was trained on (``ball-ideal`` -> ``ball``)."""
+    return name.split("-", 1)[0]
 
 
 def plain(obj, where: str = "checkpoint"):
@@ -152,7 +164,7 @@ def _check_payload(payload: dict, path: Path) -> None:
 
 
 def bundled_model_path(name: str) -> Path:
-    """The shipped model of a simulated task (``ball``, ``stick``, ``die``)."""
+    """The shipped model ``name`` (see :data:`BUNDLED`)."""
     if name not in BUNDLED:
         raise ConfigError(f"no bundled model {name!r}; bundled models: {', '.join(BUNDLED)}")
     return BUNDLED_DIR / f"{name}.pt"

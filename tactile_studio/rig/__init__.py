@@ -19,7 +19,7 @@ from tactile_studio.rig.base import (
     TactileSensor,
     WatchedStage,
 )
-from tactile_studio.rig.factory import SIM_SPECS, SIM_TASKS, open_rig
+from tactile_studio.rig.factory import SIM_SPECS, SIM_TASKS, open_rig, parse_sim_spec, sim_spec
 from tactile_studio.rig.images import to_model_image
 
 __all__ = [
@@ -34,5 +34,7 @@ __all__ = [
     "TactileSensor",
     "WatchedStage",
     "open_rig",
+    "parse_sim_spec",
+    "sim_spec",
     "to_model_image",
 ]

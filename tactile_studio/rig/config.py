@@ -36,6 +36,7 @@ from tactile_studio.rig.base import Limits, Rig, Stage
 from tactile_studio.rig.camera import CameraConfig, CameraSensor
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
 from tactile_studio.rig.guard import GuardConfig, GuardedStage
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 
 TASKS = ("ball", "stick", "die")
 
@@ -65,6 +66,8 @@ class RigConfig:
     stage: GrblConfig | SimStageConfig
     sensor: CameraConfig | SimSensorConfig
     guard: GuardConfig | None
+    level: str = DEFAULT_LEVEL  # the simulator level of the simulated parts
+
 
 
 # ---------------------------------------------------------------------- value checkers
@@ -151,7 +154,7 @@ SIM_STAGE_KEYS = {"kind": _str}
 SIM_SENSOR_KEYS = {"kind": _str, "offset_mm": _vec3}
 GUARD_KEYS = {"enabled": _bool, "max_deviation": _num, "max_force_n": _num, "step_mm": _num, "percentile": _num,
               "gel_stiffness_n_per_mm": _num, "force_step_fraction": _num, "release_fraction": _num}
-TOP_KEYS = ("task", "stage", "sensor", "guard")
+TOP_KEYS = ("task", "level", "stage", "sensor", "guard")
 
 
 def _check_keys(section: str, table, spec: dict, what: str) -> dict:
@@ -241,9 +244,12 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
         simulated = isinstance(stage, SimStageConfig) or isinstance(sensor, SimSensorConfig)
         if simulated and task is None:
             raise ConfigError(f"task is required when a part is 'sim': one of {', '.join(TASKS)}")
+        level = data.get("level", DEFAULT_LEVEL)
+        if level not in LEVELS:
+            raise ConfigError(f"level must be one of {', '.join(LEVELS)} (the simulator's), got {level!r}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard)
+    return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard, level=level)
 
 
 def load_rig_config(path) -> RigConfig:
@@ -269,11 +275,11 @@ def load_rig_config(path) -> RigConfig:
 
 
 # ---------------------------------------------------------------------- building
-def _open_sim_rig(task: str, seed) -> Rig:
-    """The simulated rig of ``task``, through the public factory (patched in tests)."""
+def _open_sim_rig(task: str, level: str, seed) -> Rig:
+    """The simulated rig of ``task`` at ``level``, through the public factory (patched in tests)."""
     from tactile_studio.rig import factory
 
-    return factory.open_rig(f"sim:{task}", seed=seed)
+    return factory.open_rig(factory.sim_spec(task, level), seed=seed)
 
 
 class SimFollowerSensor:
@@ -351,7 +357,7 @@ def build_rig(config: RigConfig, *, seed=0) -> Rig:
     spec, task = config.path, config.task
     sim: Rig | None = None  # where the force comes from the simulator
     if isinstance(config.stage, SimStageConfig):
-        sim = _open_sim_rig(task, seed)
+        sim = _open_sim_rig(task, config.level, seed)
         if isinstance(config.sensor, SimSensorConfig):
             rig = sim
         else:
@@ -366,7 +372,7 @@ def build_rig(config: RigConfig, *, seed=0) -> Rig:
         stage = GrblStage(config.stage)
         try:
             if isinstance(config.sensor, SimSensorConfig):
-                sim = _open_sim_rig(task, seed)
+                sim = _open_sim_rig(task, config.level, seed)
                 sensor = SimFollowerSensor(stage, sim, config.sensor.offset_mm)
                 force = sensor.force_n
             else:

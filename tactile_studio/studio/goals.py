@@ -39,9 +39,9 @@ import cv2
 import numpy as np
 
 from tactile_studio import imageio
-from tactile_studio.errors import RecordingError
+from tactile_studio.errors import RecordingError, RigSpecError
 from tactile_studio.fileio import atomic_write_bytes
-from tactile_studio.rig import MODEL_SIZE, to_model_image
+from tactile_studio.rig import MODEL_SIZE, parse_sim_spec, to_model_image
 from tactile_studio.studio import workspace
 from tactile_studio.studio.state import StudioState
 from tactile_studio.studio.strips import PANEL_COLS, PANEL_SCALE, grid, tile
@@ -73,8 +73,13 @@ class Goal:
 
 
 def task_of_spec(spec: str) -> str | None:
-    """The task a rig spec names (``sim:ball`` -> ``ball``); None for a rig.toml or an empty spec."""
-    return spec.split(":", 1)[1] if isinstance(spec, str) and spec.startswith("sim:") else None
+    """The task a rig spec names (``sim:ball:bench`` -> ``ball``); None for a rig.toml, an empty
+    or an unreadable spec (a goal file's ``rig`` is not trusted to be valid)."""
+    try:
+        parsed = parse_sim_spec(spec)
+    except RigSpecError:
+        return None
+    return None if parsed is None else parsed[0]
 
 
 def offered_goals(goals: list[Goal], task: str | None) -> tuple[list[Goal], list[Goal]]:

@@ -181,17 +181,18 @@ def model_choices(models_dir: Path, task: str | None = None) -> list[str]:
     return [BUNDLED, *trained]
 
 
-def resolve_mpc_model(model, task: str | None) -> str | Path:
+def resolve_mpc_model(model, task: str | None, level: str | None = None) -> str | Path:
     """``model`` as :func:`tactile_studio.model.checkpoint.load_predictor` takes it.
 
-    None or ``"bundled"``: the bundled model of ``task``; else a model directory (holding
-    ``model.pt``) or a checkpoint path. ConfigError when there is no such file.
+    None or ``"bundled"``: the bundled model of ``task`` for the simulator ``level`` (None:
+    hardware or the bench level); else a model directory (holding ``model.pt``) or a
+    checkpoint path. ConfigError when there is no such file.
     """
     from tactile_studio.model.checkpoint import BUNDLED as BUNDLED_NAMES
-    from tactile_studio.model.checkpoint import resolve_model
+    from tactile_studio.model.checkpoint import bundled_name, resolve_model
 
     if model is None or model == BUNDLED:
-        name = task or "ball"
+        name = bundled_name(task or "ball", level)
         if name not in BUNDLED_NAMES:
             raise ConfigError(f"no bundled model for the {name!r} task: train one (Jobs > Train model) and choose it")
         if not resolve_model(name).is_file():
@@ -526,7 +527,7 @@ def make_mpc_job(rig, goal_path: Path, model=None, *, steps: int, cem_samples: i
     if steps < 1 or cem_samples < 2 or cem_iters < 1 or refine_steps < 0:
         raise ConfigError(f"steps, CEM samples, iterations and refinement steps must be >= 1, 2, 1, 0; "
                           f"got {steps}, {cem_samples}, {cem_iters}, {refine_steps}")
-    spec = resolve_mpc_model(model, rig.task)
+    spec = resolve_mpc_model(model, rig.task, getattr(rig, "level", None))
     goal = load_run_goal(rig, goal_path)
     seed = secrets.randbits(31) if seed is None else int(seed)
     base = MPCConfig()
@@ -567,7 +568,7 @@ def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: 
     seed = secrets.randbits(31) if seed is None else int(seed)
 
     def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
-        controller = CentroidController(CentroidConfig.for_task(rig.task))
+        controller = CentroidController(CentroidConfig.for_task(rig.task, level=getattr(rig, "level", None)))
         return _run_toward_goal(rig, controller, goal, steps=steps, run_dir=run_dir, seed=seed, label="centroid",
                                 progress=progress, cancel=cancel, cost_title="centroid distance per step (px)")
 

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from tactile_studio.errors import TactileStudioError
-from tactile_studio.rig import SIM_SPECS
+from tactile_studio.rig import SIM_TASKS, parse_sim_spec, sim_spec
 from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
 
 log = logging.getLogger(__name__)
@@ -249,7 +249,8 @@ class JobsPanel:
             self.plot = gui.add_image(np.full((8, 8, 3), 255, np.uint8), format="png", visible=False)
 
         with gui.add_folder("Collect data"):
-            specs = list(SIM_SPECS) if state.is_simulated else [state.spec]
+            here = parse_sim_spec(state.spec) if state.is_simulated else None
+            specs = [sim_spec(task, here[1]) for task in SIM_TASKS] if here else [state.spec]  # at the studio's level
             self.collect_rig = gui.add_dropdown("Task", specs, initial_value=state.spec if state.spec in specs else specs[0],
                                                 hint="simulated rigs collect in their own world; hardware uses the studio's rig")
             self.collect_episodes = gui.add_number("Episodes", 20, min=1, max=100000, step=1)

@@ -221,6 +221,19 @@ class GelOptics:
         """The no-contact frame without noise (the median of many frames): RGB uint8 (H, W, 3)."""
         return self._background_u8.copy()
 
+    def base_levels(self) -> np.ndarray:
+        """The no-contact frame as float32 levels (H, W, 3), for a camera model to build on:
+        its uint8 values + 0.5, so that truncating to uint8 rounds. Shared: do not write to it."""
+        return self._base
+
+    def shading(self, indent_mm: np.ndarray) -> np.ndarray | None:
+        """The colour change float32 (H, W, 3) that ``indent_mm`` causes (None: no contact),
+        for a camera model to build on. A buffer, valid until the next render."""
+        raw = self._checked(indent_mm)
+        if float(raw.max()) <= 0.0:
+            return None
+        return self._shade(np.maximum(raw, 0.0) if raw.min() < 0.0 else raw)
+
     def render(self, indent_mm: np.ndarray) -> np.ndarray:
         """A noisy frame, RGB uint8 (H, W, 3), of the gel pushed in by ``indent_mm`` float32 (H, W)."""
         return self._render(indent_mm, noisy=True)
@@ -229,13 +242,17 @@ class GelOptics:
         """As :meth:`render`, without noise (deterministic; for golden tests)."""
         return self._render(indent_mm, noisy=False)
 
-    def _render(self, indent_mm: np.ndarray, *, noisy: bool) -> np.ndarray:
+    def _checked(self, indent_mm: np.ndarray) -> np.ndarray:
         raw = np.asarray(indent_mm, dtype=np.float32)
         if raw.shape != self.native_size:
             raise ValueError(f"indent_mm must have shape {self.native_size} (H, W), got {raw.shape}")
-        peak = float(raw.max())
-        if not math.isfinite(peak):
+        if not math.isfinite(float(raw.max())):
             raise ValueError("indent_mm holds NaN or infinite values")
+        return raw
+
+    def _render(self, indent_mm: np.ndarray, *, noisy: bool) -> np.ndarray:
+        raw = self._checked(indent_mm)
+        peak = float(raw.max())
         img = self._buf["img"]
         if peak <= 0.0:  # no contact: the background shows through everywhere
             img[:] = self._base

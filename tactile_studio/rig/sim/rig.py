@@ -4,14 +4,21 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tactile_studio.errors import StageAlarmError
 from tactile_studio.rig.base import GroundTruth, Limits, Rig, jog_feed
+from tactile_studio.rig.factory import sim_spec
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, StageBench, check_level
+from tactile_studio.rig.sim.gel_bench import GelSurface
 from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
 from tactile_studio.rig.sim.tasks import PixelGrid, make_task
 from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
+
+if TYPE_CHECKING:
+    from tactile_studio.rig.sim.camera_bench import BenchCamera
 
 CONTACT_EPS_MM = 0.01  # indentation below this is not contact (well under the image noise)
 
@@ -30,19 +37,35 @@ class SimStage:
     :class:`~tactile_studio.rig.base.JoggingStage`: one continuous jog at a chosen feed.
     """
 
-    def __init__(self, world: SimWorld, limits: Limits):
+    def __init__(self, world: SimWorld, limits: Limits, mechanics: StageBench | None = None):
         self._world = world
         self._limits = limits
         self._stop = threading.Event()
         self._state = "idle"
         self._target_mm = world.carriage_mm()
+        # The bench level's lead screws: the carriage lags a reversal by the backlash and
+        # ends each move with some scatter; the controller counts steps, so it reports where
+        # it sent the carriage (the reading is the carriage plus that error).
+        self._mechanics = mechanics
+        self._error_mm = np.zeros(3)  # reported minus actual
+        self._direction = np.zeros(3)  # the last move's sign per axis
+        self._rng = np.random.default_rng(0)
+
+    def reseed(self, rng: np.random.Generator) -> None:
+        """The scatter's generator (a rig reset); the screws start taken up in +x, +y, +z."""
+        self._rng = rng
+        self._direction = np.ones(3)
+        self._error_mm = np.zeros(3)
+        if self._mechanics is not None:
+            self._error_mm = np.full(3, self._mechanics.backlash_mm / 2.0)
 
     @property
     def position_mm(self) -> np.ndarray:
         """Where the carriage is. The servo sits within ~0.02 mm of its target; the reading
-        is clipped to the travel box so that a position read back is always a valid target."""
+        is clipped to the travel box so that a position read back is always a valid target.
+        On the bench level, where the controller believes it is (see :meth:`reseed`)."""
         with self._world.lock:
-            return self._limits.clip(self._world.carriage_mm())
+            return self._limits.clip(self._world.carriage_mm() + self._error_mm)
 
     @property
     def limits(self) -> Limits:
@@ -87,8 +110,8 @@ class SimStage:
         self._state = "moving"
         self._target_mm = target_mm
         try:
-            completed = self._world.move(target_mm, stop=self._stop, until=until, check_mm=check_mm,
-                                         jog_feed_mm_min=jog_feed_mm_min)
+            completed = self._world.move(self._actual_target(target_mm), stop=self._stop, until=until,
+                                         check_mm=check_mm, jog_feed_mm_min=jog_feed_mm_min)
         except BaseException:
             self._target_mm = self.position_mm
             self._state = "idle" if not self._stop.is_set() else "locked"
@@ -100,6 +123,18 @@ class SimStage:
                 raise StageAlarmError("the move was stopped; call unlock() before moving again")
         self._state = "idle"
         return completed
+
+    def _actual_target(self, target_mm: np.ndarray) -> np.ndarray:
+        """Where the carriage really goes for a commanded ``target_mm`` (the bench's screws)."""
+        if self._mechanics is None:
+            return target_mm
+        step = np.asarray(target_mm, dtype=float) - self.position_mm
+        moving = np.abs(step) > 1e-9
+        self._direction = np.where(moving, np.sign(step), self._direction)
+        half = self._mechanics.backlash_mm / 2.0
+        scatter = self._rng.normal(0.0, self._mechanics.repeatability_mm, 3) * moving
+        self._error_mm = np.where(moving, self._direction * half - scatter, self._error_mm)
+        return np.asarray(target_mm, dtype=float) - self._error_mm
 
     def stop(self) -> None:
         self._stop.set()
@@ -120,7 +155,7 @@ class SimStage:
 
     def reset_to(self, position_mm) -> None:
         """Place the carriage without motion (rig resets only)."""
-        self._world.teleport_carriage(position_mm)
+        self._world.teleport_carriage(np.asarray(position_mm, dtype=float) - self._error_mm)
         self._target_mm = np.asarray(position_mm, dtype=float)
 
     def close(self) -> None:
@@ -136,11 +171,22 @@ class SimStage:
 class SimSensor:
     """The simulated GelSight: renders the world's gel indentation through the optics."""
 
-    def __init__(self, world: SimWorld, optics: GelOptics):
+    def __init__(self, world: SimWorld, optics: GelOptics, *, camera: BenchCamera | None = None,
+                 gel: GelSurface | None = None):
+        """Args:
+            world: the simulated world the sensor looks at.
+            optics: the ideal optical model (indentation -> image).
+            camera: the bench level's camera and lights (noise, flicker, warm-up drift,
+                vignetting, lens, marks; its latency is the world's history); None: the ideal camera.
+            gel: the bench level's gel surface (a fading imprint, shear); None: an ideal gel.
+        """
         self._world = world
         self._optics = optics
         self._grid = pixel_grid(optics.config)
         self._render_lock = threading.Lock()  # the noise generator is not thread-safe
+        self._camera = camera
+        self._gel = gel
+        self._background = None
 
     @property
     def native_size(self) -> tuple[int, int]:
@@ -160,12 +206,41 @@ class SimSensor:
         return self._world.task.indentation_mm(qpos, carriage, self._grid)
 
     def read(self) -> np.ndarray:
-        indent = self.indentation_mm()
+        if self._camera is None and self._gel is None:
+            indent = self.indentation_mm()
+            with self._render_lock:
+                return self._optics.render(indent)
+        world = self._world
+        latency = self._camera.config.latency_s if self._camera is not None else 0.0
+        with world.lock:
+            t_s = world.sim_time_s
+            qpos, carriage = world.snapshot_at(latency)
+            shear_force = world.pad_tangential_force_n() if self._gel is not None else None
+        indent = world.task.indentation_mm(qpos, carriage, self._grid)
         with self._render_lock:
-            return self._optics.render(indent)
+            if self._gel is not None:
+                indent = self._gel.surface(indent, t_s, shear_force)
+            if self._camera is None:
+                return self._optics.render(indent)
+            return self._camera.frame(self._optics.base_levels(), self._optics.shading(indent), t_s)
 
     def background(self) -> np.ndarray:
-        return self._optics.background()
+        """The no-contact reference frame. On the bench level, the one captured when the
+        sensor was switched on: the LEDs' warm-up makes it stale, as on a real bench."""
+        if self._camera is None:
+            return self._optics.background()
+        if self._background is None:
+            self._background = self._camera.background(self._optics.base_levels())
+        return self._background.copy()
+
+    def reseed(self, rng: np.random.Generator) -> None:
+        """A rig reset: the noise sequence restarts, the gel is at rest, the camera has been on
+        for a drawn while."""
+        self._optics.reseed(rng.integers(2**63))
+        if self._gel is not None:
+            self._gel.reset()
+        if self._camera is not None:
+            self._camera.reseed(rng)
 
     def close(self) -> None:
         pass
@@ -180,10 +255,13 @@ class SimSensor:
 class SimRig(Rig):
     """A rig whose stage and sensor share one simulated world, with ground truth."""
 
-    def __init__(self, world: SimWorld, stage: SimStage, sensor: SimSensor, *, seed):
-        super().__init__(stage, sensor, spec=f"sim:{world.task.name}", task=world.task.name,
+    def __init__(self, world: SimWorld, stage: SimStage, sensor: SimSensor, *, seed, level: str = "ideal",
+                 effects: BenchEffects | None = None):
+        super().__init__(stage, sensor, spec=sim_spec(world.task.name, level), task=world.task.name,
                          start_mm=world.task.start_mm)
         self.world = world
+        self.level = level
+        self.effects = effects
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
     @property
@@ -218,10 +296,12 @@ class SimRig(Rig):
         if lift_z > here[2] + 1e-6:
             stage.move_to(here[0], here[1], lift_z)
         self.world.reset_data()
+        if self.effects is not None:
+            stage.reseed(rng)
         stage.reset_to(self.world.task.start_mm)
         self.world.task.reset(self.world, rng)
         sensor: SimSensor = self.sensor  # type: ignore[assignment]
-        sensor.optics.reseed(rng.integers(2**63))
+        sensor.reseed(rng)
 
     def press(self, depth_mm: float, *, step_mm: float = 0.1, contact_n: float = 0.05) -> None:
         """Lower the sensor until the load cell feels contact, then press ``depth_mm`` deeper.
@@ -271,17 +351,39 @@ class SimRig(Rig):
 def open_sim_rig(
     task: str,
     *,
+    level: str = DEFAULT_LEVEL,
     seed: int | np.random.Generator | None = 0,
     optics: OpticsConfig | None = None,
     physics: PhysicsConfig | None = None,
+    effects: BenchEffects | None = None,
 ) -> SimRig:
-    """Build the simulated rig of a task, reset to its start state."""
-    sim_task = make_task(task)
+    """Build the simulated rig of a task at a level (``bench`` or ``ideal``), reset to its start state.
+
+    ``effects``: on the bench level, which effects act and their parameters (default: all,
+    as :mod:`tactile_studio.rig.sim.bench` gives them); ignored on the ideal level.
+    """
+    effects = (effects or BenchEffects()) if check_level(level) == "bench" else None
+
+    def part(name: str):
+        return getattr(effects, name) if effects is not None and effects.on(name) else None
+
+    sim_task = make_task(task, effects)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     gel = GelOptics(optics, seed=rng.integers(2**32))
     cfg = gel.config
     field_half_mm = (cfg.width_px * cfg.mm_per_px / 2, cfg.height_px * cfg.mm_per_px / 2)
-    world = SimWorld(sim_task, physics, pad_half_mm=field_half_mm)
-    rig = SimRig(world, SimStage(world, sim_task.limits), SimSensor(world, gel), seed=rng)
+    camera_part = part("camera")
+    latency_s = camera_part.latency_s if camera_part is not None else 0.0
+    world = SimWorld(sim_task, physics, pad_half_mm=field_half_mm, gel=part("gel"), history_s=2 * latency_s,
+                     hold_dwell_s=latency_s)
+    camera = None
+    if camera_part is not None:
+        from tactile_studio.rig.sim.camera_bench import BenchCamera
+
+        camera = BenchCamera(camera_part, cfg.height_px, cfg.width_px)
+    surface = GelSurface(part("gel"), (cfg.height_px, cfg.width_px), cfg.mm_per_px) if part("gel") else None
+    stage = SimStage(world, sim_task.limits, part("stage"))
+    rig = SimRig(world, stage, SimSensor(world, gel, camera=camera, gel=surface), seed=rng, level=level,
+                 effects=effects)
     rig.reset()
     return rig

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,6 +24,7 @@ import mujoco
 import numpy as np
 
 from tactile_studio.errors import ConfigError
+from tactile_studio.rig.sim.bench import GelBench
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, SimTask
 
 MM = 1e-3  # metres per millimetre
@@ -75,7 +77,7 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
   <asset>{task.assets_xml()}</asset>
   <worldbody>
     <geom name="table" type="plane" size="0.1 0.1 0.01" pos="0 0 0" friction="{task.table_friction} 0.005 0.0001"
-          {STIFF_CONTACT} contype="1" conaffinity="1"/>
+          {task.table_contact_xml} contype="1" conaffinity="1"/>
     {task.bodies_xml()}
     <body name="carriage" pos="0 0 0" gravcomp="1">
       <joint name="stage_x" type="slide" axis="1 0 0"/>
@@ -132,12 +134,19 @@ class SimWorld:
     """
 
     def __init__(self, task: SimTask, config: PhysicsConfig | None = None, *,
-                 pad_half_mm: tuple[float, float] = (16.0, 12.0)):
+                 pad_half_mm: tuple[float, float] = (16.0, 12.0), gel: GelBench | None = None,
+                 history_s: float = 0.0, hold_dwell_s: float = 0.0):
         """Args:
             task: the object on the bench.
             config: physics settings.
             pad_half_mm: half the gel's size in x and y; the simulated rig makes it the
                 camera's field of view, so every contact is seen.
+            gel: the bench level's viscoelastic gel (a standard linear solid: part of the
+                stiffness relaxes); None: a purely elastic gel (the ideal level).
+            history_s: keep this many seconds of past states for :meth:`snapshot_at` (a
+                camera's latency); 0: none.
+            hold_dwell_s: after a move is halted, the physics runs on this long with the
+                carriage holding (time passes after a stop, so a delayed camera catches up).
         """
         self.task = task
         self.config = config or PhysicsConfig()
@@ -150,8 +159,18 @@ class SimWorld:
         self._gel_qadr = jnt("gel").qposadr[0]
         self._gel_vadr = jnt("gel").dofadr[0]
         self._gel_id = jnt("gel").id
+        self._pad_geom = self.model.geom("pad").id
         self._gel_k = self.config.gel_stiffness_n_per_mm * 1000.0
         self._gel_stop_m = self.config.gel_travel_mm * MM
+        # Standard linear solid: force = k q - f k s, where the dashpot's displacement s
+        # follows q with the relaxation time; applied as the gel joint's spring reference.
+        self._relax_fraction = gel.relaxed_fraction if gel is not None else 0.0
+        self._relax_s = gel.relaxation_s if gel is not None else math.inf
+        self._dashpot_m = 0.0
+        self._history: deque | None = None
+        if history_s > 0:
+            self._history = deque(maxlen=int(math.ceil(history_s / (10 * self.config.timestep_s))) + 8)
+        self._hold_dwell_s = hold_dwell_s
         task.bind(self.model, self.data)
         self.teleport_carriage(task.start_mm)  # never start with the gel inside the object
 
@@ -176,7 +195,7 @@ class SimWorld:
         joint's hard stop) carries, as a load cell behind the backing would read.
         """
         q = float(self.data.qpos[self._gel_qadr])
-        force = max(0.0, q * self._gel_k)
+        force = max(0.0, (q - self._relax_fraction * self._dashpot_m) * self._gel_k)
         if q >= self._gel_stop_m:
             d = self.data
             rows = (d.efc_type[: d.nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_JOINT) & (
@@ -189,6 +208,9 @@ class SimWorld:
         episode depends only on its reset's seed, not on the episodes before it."""
         with self.lock:
             mujoco.mj_resetData(self.model, self.data)
+            self._set_dashpot(0.0)
+            if self._history is not None:
+                self._history.clear()
         self.teleport_carriage(self.task.start_mm)
 
     # -- motion -----------------------------------------------------------------------
@@ -244,10 +266,12 @@ class SimWorld:
                 self._hold()
                 return False
             with self.lock:
-                for i in range(i0, min(i0 + chunk, n_move + n_settle)):
+                i1 = min(i0 + chunk, n_move + n_settle)
+                for i in range(i0, i1):
                     if i < n_move:
                         self.data.ctrl[:3] = start + (target - start) * profile[i]
                     mujoco.mj_step(self.model, self.data)
+                self._after_steps(i1 - i0)
             if until is not None and until():
                 self._hold()
                 return False
@@ -261,14 +285,63 @@ class SimWorld:
         """Stop the carriage where it is (its servo target becomes its position)."""
         with self.lock:
             self.data.ctrl[:3] = self.data.qpos[self._stage_qadr]
+        if self._hold_dwell_s > 0:
+            self.settle(self._hold_dwell_s)
 
     def settle(self, seconds: float) -> None:
         """Step the physics with the carriage holding still."""
+        n = int(math.ceil(seconds / self.config.timestep_s))
         with self.lock:
-            for _ in range(int(math.ceil(seconds / self.config.timestep_s))):
-                mujoco.mj_step(self.model, self.data)
+            for i0 in range(0, n, 10):
+                for _ in range(min(10, n - i0)):
+                    mujoco.mj_step(self.model, self.data)
+                self._after_steps(min(10, n - i0))
+
+    def _after_steps(self, n_steps: int) -> None:
+        """Bookkeeping every few physics steps (under the lock): the gel's relaxation, the history."""
+        if self._relax_fraction > 0:
+            q = float(self.data.qpos[self._gel_qadr])
+            alpha = 1.0 - math.exp(-n_steps * self.config.timestep_s / self._relax_s)
+            self._set_dashpot(self._dashpot_m + (q - self._dashpot_m) * alpha)
+        if self._history is not None:
+            self._history.append((float(self.data.time), self.data.qpos.copy(), self.carriage_mm()))
+
+    def _set_dashpot(self, s_m: float) -> None:
+        self._dashpot_m = s_m
+        if self._relax_fraction > 0:
+            self.model.qpos_spring[self._gel_qadr] = self._relax_fraction * s_m
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         """A consistent (qpos, carriage_mm) copy for rendering outside the lock."""
         with self.lock:
             return self.data.qpos.copy(), self.carriage_mm()
+
+    def snapshot_at(self, delay_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`snapshot`, of the state ``delay_s`` of simulated time ago (the newest kept
+        state at or before then; the oldest kept one if the history is shorter)."""
+        with self.lock:
+            if self._history is None or delay_s <= 0 or not self._history:
+                return self.data.qpos.copy(), self.carriage_mm()
+            when = float(self.data.time) - delay_s
+            chosen = self._history[0]
+            for entry in self._history:
+                if entry[0] > when + 1e-12:
+                    break
+                chosen = entry
+            return chosen[1].copy(), chosen[2].copy()
+
+    def pad_tangential_force_n(self) -> np.ndarray:
+        """(2,) the x/y force that the objects exert on the gel's surface now, N."""
+        d, m = self.data, self.model
+        total = np.zeros(3)
+        out = np.zeros(6)
+        with self.lock:
+            pad = self._pad_geom
+            for i in range(d.ncon):
+                c = d.contact[i]
+                if c.geom1 != pad and c.geom2 != pad:
+                    continue
+                mujoco.mj_contactForce(m, d, i, out)
+                f = c.frame.reshape(3, 3).T @ out[:3]  # world frame, along the contact's normal
+                total += f if f[2] >= 0 else -f  # on the pad: objects below push it up
+        return total[:2]

@@ -1,22 +1,27 @@
 """The simulated tasks: ball, stick and die."""
 
+from tactile_studio.rig.sim.bench import BenchEffects
 from tactile_studio.rig.sim.tasks.base import PixelGrid, SimTask
 
 
-def make_task(name: str) -> SimTask:
-    """A fresh task object by name (``ball``, ``stick``, ``die``)."""
+def make_task(name: str, effects: BenchEffects | None = None) -> SimTask:
+    """A fresh task object by name (``ball``, ``stick``, ``die``); ``effects``: the bench
+    level's (the task takes its own part where that effect is on), None: the ideal level."""
+    def part(effect: str):
+        return getattr(effects, effect) if effects is not None and effects.on(effect) else None
+
     if name == "ball":
         from tactile_studio.rig.sim.tasks.ball import BallTask
 
-        return BallTask()
+        return BallTask(part("ball"))
     if name == "stick":
         from tactile_studio.rig.sim.tasks.stick import StickTask
 
-        return StickTask()
+        return StickTask(part("stick"))
     if name == "die":
         from tactile_studio.rig.sim.tasks.die import DieTask
 
-        return DieTask()
+        return DieTask(part("die"))
     raise ValueError(f"unknown simulated task {name!r}; valid tasks are ball, stick, die")
 
 

@@ -3,6 +3,10 @@
 Pressed and dragged, the ball rolls between the gel and the bowl, so its contact moves
 opposite to the sensor at about half the sensor's speed. Lifted off, the bowl's slope
 brings it back toward the middle.
+
+On the bench level (:class:`~tactile_studio.rig.sim.bench.BallBench`) the friction is that
+of steel on silicone and on a printed bowl, with rolling resistance: a light press or a
+fast drag slips, and the ball can get away from under the finger.
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from tactile_studio.rig.base import Limits
+from tactile_studio.rig.sim.bench import BallBench
 from tactile_studio.rig.sim.tasks.base import OBJECT_CONTACT, STIFF_CONTACT, PixelGrid, SimTask
 
 MM = 1e-3
@@ -31,6 +36,9 @@ class BallTask(SimTask):
     start_mm = (0.0, 0.0, 8.5)
     limits = Limits(x_mm=(-14.0, 14.0), y_mm=(-14.0, 14.0), z_mm=(4.5, 30.0))
 
+    def __init__(self, bench: BallBench | None = None):
+        self.bench = bench
+
     def assets_xml(self) -> str:
         n = self.bowl_cells
         u = np.linspace(-self.bowl_half_mm, self.bowl_half_mm, n)
@@ -44,13 +52,19 @@ class BallTask(SimTask):
 
     def bodies_xml(self) -> str:
         r = self.radius_mm * MM
+        bowl = 'friction="0.8 0.005 0.0001"'
+        ball = 'friction="0.8 0.005 0.0001"'
+        if self.bench is not None:  # priorities: each pair takes its friction from the higher one
+            b = self.bench
+            bowl = f'friction="{b.bowl_friction} 0.005 0.0001" priority="2"'
+            ball = f'friction="{b.gel_friction} 0.005 {b.gel_rolling_arm_m}" condim="6" priority="1"'
         return f"""
-    <geom name="bowl" type="hfield" hfield="bowl" pos="0 0 0" friction="0.8 0.005 0.0001"
+    <geom name="bowl" type="hfield" hfield="bowl" pos="0 0 0" {bowl}
           {STIFF_CONTACT} contype="1" conaffinity="1"/>
     <body name="ball" pos="0 0 {r}">
       <freejoint name="ball"/>
       <geom name="ball" type="sphere" size="{r}" density="{self.density_kg_m3}"
-            friction="0.8 0.005 0.0001" {STIFF_CONTACT} {OBJECT_CONTACT}/>
+            {ball} {STIFF_CONTACT} {OBJECT_CONTACT}/>
     </body>"""
 
     def bind(self, model, data) -> None:

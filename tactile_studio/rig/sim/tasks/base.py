@@ -66,6 +66,7 @@ class SimTask(ABC):
     name: str
     table_friction: float = 0.8
     option_xml: str = ""  # extra attributes of MJCF <option>
+    table_contact_xml: str = STIFF_CONTACT  # the table geom's contact attributes besides friction
     start_mm: tuple[float, float, float]  # a safe pose just above the object
     limits: Limits
 

@@ -2,6 +2,10 @@
 
 Each face carries its numeral engraved 0.35 mm deep, so a face pressed into the gel can
 be told apart by touch. Opposite faces sum to 21 as on a real d20.
+
+On the bench level (:class:`~tactile_studio.rig.sim.bench.DieBench`) the die has a resin's
+density and friction, and the table a desk's lower friction: it slips and rolls
+where the ideal die tips cleanly.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 import trimesh
 
 from tactile_studio.rig.base import Limits
+from tactile_studio.rig.sim.bench import DieBench
 from tactile_studio.rig.sim.tasks.base import OBJECT_CONTACT, STIFF_CONTACT, PixelGrid, SimTask, quat_to_mat
 
 MM = 1e-3
@@ -63,7 +68,15 @@ class DieTask(SimTask):
     start_mm = (0.0, 0.0, 16.0)
     limits = Limits(x_mm=(-14.0, 14.0), y_mm=(-14.0, 14.0), z_mm=(11.5, 40.0))
 
-    def __init__(self):
+    def __init__(self, bench: DieBench | None = None):
+        self.bench = bench
+        self._geom_xml = f'friction="{self.table_friction} 0.005 0.0001" {STIFF_CONTACT}'
+        if bench is not None:
+            self.density_kg_m3 = bench.density_kg_m3
+            self.table_friction = bench.table_friction
+            # priorities: the die's friction for die-gel contacts, the table's for die-table ones
+            self._geom_xml = f'friction="{bench.gel_friction} 0.005 0.0001" priority="1" {STIFF_CONTACT}'
+            self.table_contact_xml = f'priority="2" {STIFF_CONTACT}'
         mesh = trimesh.creation.icosahedron()
         self.vertices_mm = np.asarray(mesh.vertices) * self.circumradius_mm  # (12, 3)
         self.faces = np.asarray(mesh.faces)  # (20, 3)
@@ -94,7 +107,7 @@ class DieTask(SimTask):
     <body name="die" pos="0 0 {self.inradius_mm * MM}">
       <freejoint name="die"/>
       <geom name="die" type="mesh" mesh="d20" density="{self.density_kg_m3}"
-            friction="{self.table_friction} 0.005 0.0001" {STIFF_CONTACT} {OBJECT_CONTACT}/>
+            {self._geom_xml} {OBJECT_CONTACT}/>
     </body>"""
 
     def bind(self, model, data) -> None:

@@ -7,6 +7,12 @@ the stick leans. (A concave cap under a flat, rigid pad would touch only its far
 whose lever arm holds the stick upright; the dome lets friction deflect it, as a soft
 thumb does on a real stick.) Dragging the pressed sensor deflects the stick; lifting
 lets the springs centre it.
+
+On the bench level (:class:`~tactile_studio.rig.sim.bench.StickBench`) the cap is a real
+thumbstick's: flat-topped rubber with grip bumps (a centre bump and a ring of eight, which
+are its contacts) and fine concentric ridges. A pressed gel grips it and drags it until the
+spring or the end stop wins over friction, so a slide tilts the stick while its imprint
+stays where it is; moving the imprint takes a lift, a move and a new press.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import mujoco
 import numpy as np
 
 from tactile_studio.rig.base import Limits
+from tactile_studio.rig.sim.bench import StickBench
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, STIFF_LIMIT, PixelGrid, SimTask
 
 MM = 1e-3
@@ -54,6 +61,24 @@ class StickTask(SimTask):
     start_mm = (0.0, 0.0, 16.5)
     limits = Limits(x_mm=(-14.0, 14.0), y_mm=(-14.0, 14.0), z_mm=(12.5, 35.0))
 
+    # The bench level's flat cap: grip bumps (spheres whose tops are the cap's top) and ridges.
+    bump_radius_mm = 0.6
+    bump_height_mm = 0.3  # how far the bumps stand above the flat top
+    bump_ring_mm = 4.8
+    bump_count = 8
+    flat_ridge_pitch_mm = 0.8
+    flat_ridge_height_mm = 0.1
+
+    def __init__(self, bench: StickBench | None = None):
+        self.bench = bench
+        self.flat = bench is not None and bench.flat_cap
+
+    def bump_centres_mm(self) -> np.ndarray:
+        """(N, 2) cap-local (u, v) of the flat cap's grip bumps: the centre and a ring."""
+        a = np.arange(self.bump_count) * 2.0 * np.pi / self.bump_count
+        ring = self.bump_ring_mm * np.stack([np.cos(a), np.sin(a)], axis=1)
+        return np.vstack([[0.0, 0.0], ring])
+
     @property
     def cap_top_mm(self) -> float:
         """Height of the cap's rim above the pivot."""
@@ -69,6 +94,16 @@ class StickTask(SimTask):
                  f'{STIFF_LIMIT}')
         cap_z = (self.shaft_mm + self.cap_half_height_mm) * MM
         dome_z = (self.cap_top_mm - self.dome_radius_mm) * MM  # only its top touches the gel
+        contact = f"""<geom name="dome" type="sphere" size="{self.dome_radius_mm * MM}" pos="0 0 {dome_z}" mass="0"
+            friction="1.0 0.005 0.0001" {STIFF_CONTACT}
+            contype="2" conaffinity="2"/>"""
+        if self.flat:
+            r = self.bump_radius_mm
+            z = (self.cap_top_mm - r) * MM
+            contact = "\n      ".join(
+                f'<geom name="bump{i}" type="sphere" size="{r * MM}" pos="{u * MM} {v * MM} {z}" mass="0" '
+                f'friction="{self.bench.cap_friction} 0.005 0.0001" priority="1" {STIFF_CONTACT} '
+                f'contype="2" conaffinity="2"/>' for i, (u, v) in enumerate(self.bump_centres_mm()))
         return f"""
     <geom name="housing" type="cylinder" size="0.012 0.001" pos="0 0 0.001" contype="0" conaffinity="0"/>
     <body name="stick" pos="0 0 {self.pivot_z_mm * MM}">
@@ -78,9 +113,7 @@ class StickTask(SimTask):
             density="1200" contype="0" conaffinity="0"/>
       <geom name="cap" type="cylinder" size="{self.cap_radius_mm * MM} {self.cap_half_height_mm * MM}"
             pos="0 0 {cap_z}" density="1200" contype="0" conaffinity="0"/>
-      <geom name="dome" type="sphere" size="{self.dome_radius_mm * MM}" pos="0 0 {dome_z}" mass="0"
-            friction="1.0 0.005 0.0001" {STIFF_CONTACT}
-            contype="2" conaffinity="2"/>
+      {contact}
     </body>"""
 
     def bind(self, model, data) -> None:
@@ -110,7 +143,9 @@ class StickTask(SimTask):
         return {"stick_deflection_deg": np.degrees(qpos[self._qadr])}
 
     def cap_relief_mm(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Height of the cap's top surface relative to the dome's apex, at cap-local (u, v) mm."""
+        """Height of the cap's top surface relative to its highest point, at cap-local (u, v) mm."""
+        if self.flat:
+            return self._flat_relief_mm(u, v)
         rho2 = u * u + v * v
         rho = np.sqrt(rho2)
         r = self.dome_radius_mm
@@ -121,6 +156,20 @@ class StickTask(SimTask):
         radial = np.clip(np.sin(np.pi * (rho - lo) / (hi - lo)), 0.0, None) * ((rho > lo) & (rho < hi))
         angular = np.clip(np.cos(self.ridge_count * np.arctan2(v, u)), 0.0, None) ** 4
         return dome + dot + self.ridge_height_mm * radial * angular
+
+    def _flat_relief_mm(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The flat cap: its top below the bump tops, fine concentric ridges, the bumps (the
+        physics' contact spheres, so the image shows contact wherever the physics has it)."""
+        rho = np.sqrt(u * u + v * v)
+        out = self.flat_ridge_height_mm * np.clip(np.cos(2.0 * np.pi * rho / self.flat_ridge_pitch_mm), 0.0, None)
+        out -= self.bump_height_mm
+        r = self.bump_radius_mm
+        for bu, bv in self.bump_centres_mm():
+            near = np.nonzero((np.abs(u - bu) < r) & (np.abs(v - bv) < r))  # the pixels under this bump
+            if near[0].size:
+                d2 = (u[near] - bu) ** 2 + (v[near] - bv) ** 2
+                out[near] = np.maximum(out[near], np.sqrt(np.maximum(r * r - d2, 0.0)) - r)
+        return out
 
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         out = np.zeros(grid.shape, np.float32)
