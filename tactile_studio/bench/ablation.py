@@ -32,7 +32,7 @@ def variants(task: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
 
 def run_ablation(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str, str], object] | None,
                  progress: Callable[[str, str], None] | None = None) -> dict:
-    """Every variant of :data:`VARIANTS` on every task; writes ``ablation.json`` and ``ablation.md``."""
+    """Every variant of :func:`variants` on every task; writes ``ablation.json`` and ``ablation.md``."""
     from tactile_studio.model.checkpoint import bundled_name
 
     out = Path(out_dir)
@@ -60,11 +60,11 @@ def ablation_markdown(table: dict, controllers: tuple[str, ...]) -> str:
     """One row per task and controller, one column per variant."""
     names = list(COLUMNS)
     lines = ["| task | controller | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
-    for task, variants in table.items():
+    for task, row in table.items():
         for c in controllers:
             cells = []
             for name in names:
-                r = variants[name][c]
+                r = row[name][c]
                 if task == "die":
                     cells.append("-" if r["success_rate"] is None else f"{100 * r['success_rate']:.0f} %")
                 else:

@@ -139,6 +139,9 @@ class StageBench:
     repeatability_mm: float = 0.01  # per-move scatter (std) of where the carriage ends
 
 
+EFFECTS = ("stick", "ball", "die", "gel", "camera", "stage")
+
+
 @dataclass(frozen=True)
 class BenchEffects:
     """Every effect of the bench level. ``enabled`` names the ones that act (all, by default);
@@ -150,13 +153,11 @@ class BenchEffects:
     gel: GelBench = field(default_factory=GelBench)
     camera: CameraBench = field(default_factory=CameraBench)
     stage: StageBench = field(default_factory=StageBench)
-    enabled: frozenset[str] = frozenset({"stick", "ball", "die", "gel", "camera", "stage"})
+    enabled: frozenset[str] = frozenset(EFFECTS)
 
-    def on(self, effect: str) -> bool:
-        return effect in self.enabled
-
-
-EFFECTS = ("stick", "ball", "die", "gel", "camera", "stage")
+    def part(self, effect: str):
+        """The parameters of ``effect`` where it is enabled, else None (that part stays ideal)."""
+        return getattr(self, effect) if effect in self.enabled else None
 
 
 def effects_for(level: str) -> BenchEffects | None:

@@ -26,8 +26,7 @@ import cv2
 import numpy as np
 
 from tactile_studio.rig.sim.bench import GelBench
-
-CONTACT_EPS_MM = 0.01
+from tactile_studio.rig.sim.tasks.base import CONTACT_EPS_MM
 
 
 class GelSurface:

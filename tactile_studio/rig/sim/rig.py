@@ -15,12 +15,12 @@ from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, StageBench
 from tactile_studio.rig.sim.gel_bench import GelSurface
 from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
 from tactile_studio.rig.sim.tasks import PixelGrid, make_task
+from tactile_studio.rig.sim.tasks.base import CONTACT_EPS_MM
 from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
 
 if TYPE_CHECKING:
     from tactile_studio.rig.sim.camera_bench import BenchCamera
 
-CONTACT_EPS_MM = 0.01  # indentation below this is not contact (well under the image noise)
 
 
 def pixel_grid(config: OpticsConfig) -> PixelGrid:
@@ -365,7 +365,7 @@ def open_sim_rig(
     effects = (effects or BenchEffects()) if check_level(level) == "bench" else None
 
     def part(name: str):
-        return getattr(effects, name) if effects is not None and effects.on(name) else None
+        return None if effects is None else effects.part(name)
 
     sim_task = make_task(task, effects)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)

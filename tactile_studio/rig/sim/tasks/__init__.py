@@ -8,7 +8,7 @@ def make_task(name: str, effects: BenchEffects | None = None) -> SimTask:
     """A fresh task object by name (``ball``, ``stick``, ``die``); ``effects``: the bench
     level's (the task takes its own part where that effect is on), None: the ideal level."""
     def part(effect: str):
-        return getattr(effects, effect) if effects is not None and effects.on(effect) else None
+        return None if effects is None else effects.part(effect)
 
     if name == "ball":
         from tactile_studio.rig.sim.tasks.ball import BallTask

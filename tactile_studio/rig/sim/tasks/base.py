@@ -19,6 +19,7 @@ OBJECT_CONTACT = 'contype="3" conaffinity="3"'
 # at 4 N would sink ~0.3 mm into the pad with the defaults; the gel's compliance is the
 # pad's spring instead (see world.py), and these keep penetrations under ~0.03 mm.
 STIFF_CONTACT = 'solref="0.004 1" solimp="0.999 0.9999 0.0005"'
+CONTACT_EPS_MM = 0.01  # indentation below this is not contact (well under the image noise)
 STIFF_LIMIT = 'solreflimit="0.004 1" solimplimit="0.999 0.9999 0.0005"'
 
 
