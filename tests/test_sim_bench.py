@@ -51,6 +51,31 @@ def test_a_slide_in_contact_drags_the_stick_and_only_a_lift_moves_the_imprint():
         np.testing.assert_allclose(moved, [4.0, 0.0], atol=0.3)  # the gel is 4 mm left of where it began
 
 
+# -- ball ----------------------------------------------------------------------------------------
+def test_a_fast_drag_rolls_the_ball_and_a_lift_loses_it_from_under_the_finger():
+    """Rolling between the gel and the bowl asks for a tangential force of about m a / 3 (1.4 g
+    at the stage's 500 mm/s^2: 0.2 mN), a thousandth of what steel on silicone (0.5) offers
+    under a 2 N press, so even the fastest jog rolls the ball instead of slipping it (README:
+    ball slip). What loses the ball on the bench is a lift: the bowl takes it back."""
+    with bench_rig("ball") as rig:
+        rig.press(0.6)
+        start, here = rig.ground_truth(), rig.stage.position_mm
+        rig.stage.jog_watched(here[0], here[1] + 10.0, here[2], feed_mm_min=rig.stage.max_feed_mm_min,
+                              stop_when=lambda: False)
+        dragged = rig.ground_truth()
+        rolled = dragged.object_pos_mm[:2] - start.object_pos_mm[:2]
+        np.testing.assert_allclose(rolled, [0.0, 5.0], atol=0.3)  # half the drag: rolling, no slip
+        np.testing.assert_allclose(dragged.contact_centroid_mm - start.contact_centroid_mm, [0.0, -5.0], atol=0.3)
+        z = rig.stage.position_mm[2]
+        rig.stage.move_by(0.0, 0.0, 3.0)  # lift: the bowl rolls the ball back toward its middle
+        assert rig.ground_truth().contact_centroid_mm is None
+        rig.world.settle(2.0)
+        assert abs(rig.ground_truth().object_pos_mm[1]) < 2.0
+        rig.stage.move_to(*rig.stage.position_mm[:2], z)  # the same press again
+        found = rig.ground_truth().contact_centroid_mm
+        assert found is not None and found[1] < -9.0, f"the ball is still under the finger at {found}"
+
+
 # -- gel -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("level", ["bench", "ideal"])
 def test_the_gel_relaxes_under_a_held_press_only_on_the_bench(level):

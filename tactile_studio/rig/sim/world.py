@@ -257,6 +257,8 @@ class SimWorld:
             n_move = len(profile)
             per_step_mm = jog_feed_mm_min / 60.0 * cfg.timestep_s
         n_settle = int(math.ceil(cfg.settle_s / cfg.timestep_s))
+        path = start + (target - start) * profile[:, None]  # (n_move, 3): the servo's targets, step by step
+        ctrl, model, data, step = self.data.ctrl, self.model, self.data, mujoco.mj_step
         wall_start = time.perf_counter()
         chunk = 10  # steps between lock releases, so readers are not starved
         if until is not None and n_move and per_step_mm > 0:
@@ -269,8 +271,8 @@ class SimWorld:
                 i1 = min(i0 + chunk, n_move + n_settle)
                 for i in range(i0, i1):
                     if i < n_move:
-                        self.data.ctrl[:3] = start + (target - start) * profile[i]
-                    mujoco.mj_step(self.model, self.data)
+                        ctrl[:3] = path[i]
+                    step(model, data)
                 self._after_steps(i1 - i0)
             if until is not None and until():
                 self._hold()

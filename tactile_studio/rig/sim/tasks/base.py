@@ -50,6 +50,14 @@ class PixelGrid:
             return None
         return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
 
+    def box(self, lo_mm, hi_mm) -> tuple[slice, slice] | None:
+        """Row and column slices covering the rectangle ``lo_mm``..``hi_mm`` (x, y); None if off the image."""
+        cols = np.nonzero((self.x_mm >= lo_mm[0]) & (self.x_mm <= hi_mm[0]))[0]
+        rows = np.nonzero((self.y_mm >= lo_mm[1]) & (self.y_mm <= hi_mm[1]))[0]
+        if cols.size == 0 or rows.size == 0:
+            return None
+        return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix of a unit quaternion (w, x, y, z)."""

@@ -163,8 +163,8 @@ class DieTask(SimTask):
         s = grid.mm_per_px
         for f in np.nonzero((tri[:, :, 2].max(axis=1) > 0.0) & (normals[:, 2] > 0.2))[0]:
             a, b, c = tri[f]
-            lo, hi = tri[f, :, :2].min(axis=0), tri[f, :, :2].max(axis=0)
-            win = grid.window((lo + hi) / 2, float((hi - lo).max()) / 2 + s)
+            pushed_in = _above_gel(tri[f])[:, :2]  # only where the face is above the gel plane
+            win = grid.box(pushed_in.min(axis=0) - s, pushed_in.max(axis=0) + s)
             if win is None:
                 continue
             rows, cols = win
@@ -192,3 +192,20 @@ class DieTask(SimTask):
             np.maximum(region, depth.astype(np.float32), out=region)
         np.maximum(out, 0.0, out=out)
         return out
+
+
+def _above_gel(tri: np.ndarray) -> np.ndarray:
+    """The part of a triangle (3, 3) at z >= 0 (pushed into the gel): its polygon's vertices (k, 3).
+
+    The triangle clipped by the plane z = 0: the corners above it and where its edges cross it.
+    """
+    out = []
+    for i in range(3):
+        p, q = tri[i], tri[(i + 1) % 3]
+        if p[2] >= 0.0:
+            out.append(p)
+        if (p[2] >= 0.0) != (q[2] >= 0.0):
+            t = p[2] / (p[2] - q[2])
+            out.append(p + t * (q - p))
+    return np.array(out)
+
