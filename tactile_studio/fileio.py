@@ -1,12 +1,17 @@
-"""Crash-safe file writing, shared by recordings, checkpoints, goals and runs (a leaf module)."""
+"""Crash-safe file writing, shared by recordings, checkpoints, goals and runs, and the defensive
+reading of the small JSON files they carry (a leaf module)."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
+
+MAX_JSON_BYTES = 4 * 1024 * 1024  # manifests, sidecars and reports are a few kB; a huge one is not ours
 
 
 def fsync_dir(path: Path) -> None:
@@ -58,3 +63,49 @@ def check_directory_path(path: Path, *, option: str, what: str) -> None:
             if not p.is_dir():
                 raise ConfigError(f"{option} {path}: {p} is a file, not a directory; give {what}")
             return
+
+
+@dataclass(frozen=True)
+class Skipped:
+    """A file that was refused while listing a folder (a goal's sidecar, a run's manifest), and why."""
+
+    path: Path
+    reason: str
+
+    def describe(self, root: Path | None = None) -> str:
+        """``runs/x/run.json: holds a list, expected a JSON object`` (the path relative to ``root``)."""
+        shown = self.path
+        if root is not None:
+            try:
+                shown = self.path.relative_to(root)
+            except ValueError:
+                pass
+        return f"{shown.as_posix()}: {self.reason}"
+
+
+def json_kind(value) -> str:
+    """What a JSON value is, in words, for messages: ``a list``, ``null``..."""
+    return {list: "a list", str: "a string", int: "a number", float: "a number", bool: "true/false",
+            type(None): "null"}.get(type(value), type(value).__name__)
+
+
+def read_json_object(path: Path) -> dict:
+    """A JSON file that must hold an object; RecordingError (without the path) says what is wrong."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise RecordingError(f"{path.stat().st_size / 2**20:.0f} MB, too large for a manifest")
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise RecordingError("missing") from None
+    except UnicodeDecodeError:
+        raise RecordingError("not UTF-8 text") from None
+    except OSError as exc:
+        raise RecordingError(f"cannot be read ({exc.strerror or exc})") from None
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        raise RecordingError(f"not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise RecordingError(f"holds {json_kind(data)}, expected a JSON object")
+    return data

@@ -1,7 +1,16 @@
-"""Validated image reading: a file or an upload becomes RGB ``uint8 (H, W, 3)`` or a clear error.
+"""Image files in and out: RGB ``uint8 (H, W, 3)`` on our side, PNG and friends on disk.
 
-A leaf module like ``fileio.py`` (it imports only ``errors``), used by the studio's goals and
-by ``control.episode.read_image``. Nothing is decoded before the cheap checks pass:
+A leaf module like ``fileio.py`` (it imports only ``errors`` and ``fileio``). Everything outside
+it (and the webcam driver, ``rig/camera.py``) holds RGB; the conversion to and from OpenCV's BGR
+happens here only.
+
+Writing: :func:`encode_png` (RGB in, PNG bytes out) and :func:`write_png`, which writes
+atomically (a temporary file in the same folder, fsync, rename: :func:`fileio.atomic_write_bytes`),
+so a crash or a failed encode leaves the old file, never half a new one.
+
+Reading (:func:`read_image`, :func:`decode_image`, used by the goals and by
+``control.episode.read_image``): a file or an upload becomes RGB or a clear error, and
+nothing is decoded before the cheap checks pass:
 
 1. the size in bytes (``max_bytes``), before a file is even read;
 2. the pixel dimensions, read from the header (PNG ``IHDR``, JPEG ``SOF``, BMP, WebP), against
@@ -27,6 +36,7 @@ import cv2
 import numpy as np
 
 from tactile_studio.errors import RecordingError
+from tactile_studio.fileio import atomic_write_bytes
 
 MAX_FILE_BYTES = 64 * 1024 * 1024  # a 16 MP PNG is at most ~50 MB
 MAX_PIXELS = 4096 * 4096  # 16.7 MP: phone photos fit; decoding one takes ~70 MB
@@ -252,3 +262,46 @@ def read_image(path: Path, *, max_bytes: int = MAX_FILE_BYTES, max_pixels: int =
     except OSError as exc:
         raise RecordingError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     return decode_image(data, str(path), max_bytes=max_bytes, max_pixels=max_pixels)
+
+
+def encode_png(rgb: np.ndarray, name: str = "image") -> bytes:
+    """An RGB image as PNG bytes.
+
+    Args:
+        rgb: ``uint8 (H, W, 3)``, RGB (converted to OpenCV's BGR here).
+        name: how errors name it (a file name or path).
+
+    Raises:
+        RecordingError: (a ValueError) not ``uint8``, not ``(H, W, 3)``, empty, or not encodable.
+    """
+    arr = np.asarray(rgb)
+    if arr.dtype != np.uint8:
+        raise RecordingError(f"{name}: a PNG is written from uint8 samples (0-255), got {arr.dtype}; "
+                             "scale and convert it first (floats in [0, 1]: (x * 255).round().astype(np.uint8))")
+    if arr.ndim != 3 or arr.shape[2] != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise RecordingError(f"{name}: expected an RGB image of shape (H, W, 3), got shape {arr.shape}")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RecordingError(f"{name}: OpenCV could not encode a {arr.shape[1]}x{arr.shape[0]} PNG")
+    return buf.tobytes()
+
+
+def write_png(path: Path, rgb: np.ndarray) -> Path:
+    """Write an RGB ``uint8 (H, W, 3)`` image to ``path`` as PNG, atomically.
+
+    The image is encoded before anything touches the disk; then a temporary file beside
+    ``path`` is written, fsynced and renamed over it. Whatever fails (the encode, a full
+    disk, a kill), an existing file at ``path`` stays as it was and no temporary file is left.
+    The folder is created if missing.
+
+    Returns:
+        ``path``.
+
+    Raises:
+        RecordingError: the image is not RGB uint8 (:func:`encode_png`).
+        OSError: the file cannot be written.
+    """
+    path = Path(path)
+    data = encode_png(rgb, str(path))
+    atomic_write_bytes(path, lambda f: f.write(data))
+    return path

@@ -5,7 +5,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tactile_studio"
 
-# package -> the sibling packages it may import (errors.py, fileio.py and imageio.py are leaves anyone may import)
+# package -> the sibling packages it may import (errors.py, fileio.py, imageio.py and tasks.py are leaves anyone may import)
 ALLOWED = {
     "rig": set(),
     "data": {"rig"},
@@ -17,7 +17,7 @@ ALLOWED = {
 }
 
 
-LEAVES = ("errors", "fileio", "imageio")
+LEAVES = ("errors", "fileio", "imageio", "tasks")
 
 
 def imported_packages(path: Path) -> set[str]:

@@ -9,8 +9,9 @@ import pytest
 from tactile_studio.bench.table1 import BenchConfig, run_bench, run_task
 from tactile_studio.cli import main
 from tactile_studio.control.cem import CEMConfig
-from tactile_studio.control.episode import RunConfig, read_run
+from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.mpc import MPCConfig
+from tactile_studio.control.records import read_run
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
 from tests.fakes.predictors import ShiftPredictor
@@ -181,13 +182,13 @@ def test_mpc_plus_row_is_the_tuned_planner_and_mpc_the_papers():
 
 
 def test_bench_refuses_a_model_of_another_task(tmp_path, capsys):
-    from tactile_studio.bench.table1 import load_model
+    from tactile_studio.control.registry import load_model
 
-    assert load_model("ball", task="ball").task == "ball"
+    assert load_model("ball", "ball").task == "ball"
     with pytest.raises(ConfigError, match="die"):
-        load_model("die", task="ball")
+        load_model("die", "ball")
     assert main(["bench", "--task", "ball", "--model", "die", "--episodes", "1", "--out", str(tmp_path / "b")]) != 0
-    assert "trained on the 'die' task" in capsys.readouterr().err
+    assert "trained on the die task" in capsys.readouterr().err
     assert not (tmp_path / "b" / "results.json").exists()
 
 

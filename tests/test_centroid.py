@@ -6,19 +6,17 @@ import pytest
 from tactile_studio.bench.tune_centroid import CentroidScore, default_grid, tune_centroid
 from tactile_studio.control import Observation
 from tactile_studio.control.centroid import (
-    BENCH_TASK_GAINS,
-    BENCH_TASK_STEPS,
     GAIN_GRID,
     STEP_GRID,
-    TASK_GAINS,
-    TASK_STEPS,
     CentroidConfig,
     CentroidController,
     centroid_xy_px,
 )
-from tactile_studio.control.episode import RigSession, RunConfig, run_episode, truth_dict
+from tactile_studio.control.episode import RigSession, RunConfig, run_episode
+from tactile_studio.control.records import truth_dict
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
+from tactile_studio.tasks import task_spec
 
 
 def blob(col, row, size=(48, 64)):
@@ -69,16 +67,23 @@ def test_fixed_step_has_the_same_length_far_and_near_and_stops_in_the_deadband()
 
 
 def test_config_modes_and_task_constants():
-    for level, steps, gains in (("ideal", TASK_STEPS, TASK_GAINS), ("bench", BENCH_TASK_STEPS, BENCH_TASK_GAINS)):
+    for level in ("ideal", "bench"):
         for task in ("ball", "stick", "die"):
+            tuned = task_spec(task).tuning(level)
             fixed = CentroidConfig.for_task(task, level=level)
-            assert fixed.mode == "fixed" and (fixed.sign, fixed.step_mm) == steps[task]
+            assert fixed.mode == "fixed" and (fixed.sign, fixed.step_mm) == (tuned.sign, tuned.step_mm)
             assert fixed.step_mm in STEP_GRID
             prop = CentroidConfig.for_task(task, mode="proportional", level=level)
-            assert prop.gain_mm_per_px == gains[task] and prop.gain_mm_per_px in GAIN_GRID
+            assert prop.gain_mm_per_px == tuned.gain_mm_per_px and prop.gain_mm_per_px in GAIN_GRID
+    # the values the grid searches found (docs/control.md)
+    assert CentroidConfig.for_task("die", level="bench").step_mm == 2.0
+    assert CentroidConfig.for_task("stick", mode="proportional", level="ideal").gain_mm_per_px == -0.5
     assert CentroidConfig.for_task("die") == CentroidConfig.for_task("die", level="bench")  # the default level
     assert CentroidConfig.for_task("ball", step_mm=2.0).step_mm == 2.0
-    assert TASK_STEPS["ball"][0] < 0 and TASK_GAINS["ball"] < 0  # the ball's contact moves against the sensor
+    ball = task_spec("ball").tuning("bench")
+    assert ball.sign < 0 and ball.gain_mm_per_px < 0  # the ball's contact moves against the sensor
+    with pytest.raises(ConfigError, match="unknown task 'marble'"):
+        CentroidConfig.for_task("marble")  # not silently the ball's
     for bad in ({"mode": "pid"}, {"sign": 0}, {"sign": 2}, {"step_mm": 0.0}, {"step_mm": float("nan")}):
         with pytest.raises(ConfigError):
             CentroidConfig(**bad)

@@ -23,6 +23,7 @@ from tactile_studio.errors import (
 from tactile_studio.rig import Limits, Stage
 from tactile_studio.rig import grbl_protocol as gp
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
+from tests import rig_files
 from tests.fakes.grbl_device import FakeGrbl
 from tests.support import wait_until
 
@@ -34,10 +35,7 @@ def config(port, **kw) -> GrblConfig:
     return GrblConfig(port=port, **{**FAST, **kw})
 
 
-@pytest.fixture
-def device(tmp_path):
-    with FakeGrbl(tmp_path / "ttyGRBL") as dev:
-        yield dev
+device = rig_files.device  # a FakeGrbl at tmp_path / "ttyGRBL" (tests/rig_files.py)
 
 
 @pytest.fixture

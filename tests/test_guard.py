@@ -14,7 +14,8 @@ from tactile_studio.errors import ConfigError, ContactLimitError, StageLimitErro
 from tactile_studio.rig import Stage, open_rig
 from tactile_studio.rig.contact import guarded_stage
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
-from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
+from tactile_studio.rig.guard import GuardedStage
+from tactile_studio.rig.guard_config import GuardConfig, deviation
 from tests.fakes import ContactSensor, FakeStage
 from tests.fakes.grbl_device import FakeGrbl
 

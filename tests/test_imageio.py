@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import tactile_studio.imageio as imageio
-from tactile_studio.control.episode import goal_from_file, read_image
+from tactile_studio.control.records import goal_from_file, read_image
 from tactile_studio.errors import RecordingError
 from tactile_studio.imageio import decode_image, read_header
 

@@ -16,10 +16,12 @@ from tactile_studio.rig import open_rig
 from tactile_studio.rig.base import JoggingStage, Rig, jog_feed
 from tactile_studio.rig.contact import contact_test, guarded_stage, lower_until_contact
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
-from tactile_studio.rig.guard import GuardConfig, GuardedStage
+from tactile_studio.rig.guard import GuardedStage
+from tactile_studio.rig.guard_config import GuardConfig
 from tactile_studio.rig.sim.world import _trapezoid
 from tactile_studio.studio.jog import HOLD_HZ, HOLD_START_MESSAGES, KEYBOARD_JS, PressTracker, keyboard_html
-from tactile_studio.studio.state import JOG_DEADMAN_S, Jog, StudioState
+from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
+from tactile_studio.studio.state import StudioState
 from tests.fakes import ContactSensor, FakeStage
 from tests.fakes.grbl_device import FakeGrbl
 

@@ -6,8 +6,9 @@ import torch
 
 from tactile_studio.control import Observation
 from tactile_studio.control.cem import CEMConfig
-from tactile_studio.control.episode import RigSession, RunConfig, run_episode, truth_dict
+from tactile_studio.control.episode import RigSession, RunConfig, run_episode
 from tactile_studio.control.mpc import MPCConfig, TactileMPC, frame_weights
+from tactile_studio.control.records import truth_dict
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
 from tests.fakes.predictors import ShiftPredictor
@@ -196,7 +197,7 @@ def test_the_mpc_command_refuses_a_model_of_another_task(tmp_path, capsys):
     argv = ["mpc", "--rig", "sim:ball", "--goal", str(goal), "--steps", "1", "--samples", "20", "--iterations", "1"]
     assert main([*argv, "--model", "die", "--out", str(tmp_path / "die")]) == 2
     err = capsys.readouterr().err
-    assert "die.pt was trained on the 'die' task, not 'ball'" in err and "bundled model 'ball'" in err
+    assert "the bundled 'die' model was trained on the die task; this rig's task is ball: use --model ball" in err
     assert not (tmp_path / "die").exists()
     assert main([*argv, "--model", "ball", "--out", str(tmp_path / "ball")]) == 0  # the rig's own task runs
     assert (tmp_path / "ball").is_dir()

@@ -11,38 +11,18 @@ from tactile_studio.errors import ConfigError, ContactLimitError, DeviceNotConne
 from tactile_studio.rig import Limits, open_rig
 from tactile_studio.rig import config as rig_config
 from tactile_studio.rig.camera import CameraConfig
-from tactile_studio.rig.config import SimFollowerSensor, SimSensorConfig, load_rig_config
+from tactile_studio.rig.config import SimSensorConfig, load_rig_config
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
 from tactile_studio.rig.guard import GuardedStage
-from tests.fakes import FakeSimRig, make_video
-from tests.fakes.grbl_device import FakeGrbl
+from tactile_studio.rig.rig_build import SimFollowerSensor
+from tests import rig_files
+from tests.fakes import make_video
+from tests.rig_files import FAST_STAGE, write
+
+device = rig_files.device  # the fixtures rig.toml tests share (tests/rig_files.py)
+fake_sim = rig_files.fake_sim
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "rig.example.toml"
-FAST_STAGE = 'boot_wait_s = 0.0\npoll_interval_s = 0.02\nfeed_mm_min = 6000.0\nconnect_timeout_s = 2.0\n'
-
-
-def write(tmp_path, text, name="rig.toml") -> str:
-    path = tmp_path / name
-    path.write_text(text)
-    return str(path)
-
-
-@pytest.fixture
-def device(tmp_path):
-    with FakeGrbl(tmp_path / "ttyGRBL") as dev:
-        yield dev
-
-
-@pytest.fixture
-def fake_sim(monkeypatch):
-    opened = []
-
-    def open_sim(task, level, seed):
-        opened.append(FakeSimRig(task))
-        return opened[-1]
-
-    monkeypatch.setattr(rig_config, "_open_sim_rig", open_sim)
-    return opened
 
 
 def test_the_shipped_example_validates():

@@ -8,15 +8,9 @@ import pytest
 
 from tactile_studio.control.cem import CEMConfig
 from tactile_studio.control.centroid import CentroidConfig, CentroidController
-from tactile_studio.control.episode import (
-    RunConfig,
-    goal_from_file,
-    list_runs,
-    read_run,
-    run_episode,
-    write_run,
-)
+from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.control.records import goal_from_file, list_runs, read_run, write_run
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig import open_rig
 from tests.fakes.predictors import ShiftPredictor

@@ -248,7 +248,7 @@ def _start_mpc(page, steps: int, samples: int = 20, iterations: int = 1, refine:
 
 
 def test_run_mpc_shows_a_film_strip_and_the_run_in_review(studio, page):
-    from tactile_studio.control.episode import list_runs, read_run
+    from tactile_studio.control.records import list_runs, read_run
 
     assert studio.state.active_goal == "goal-001"  # captured above
     _start_mpc(page, 3)
@@ -270,7 +270,7 @@ def test_run_mpc_shows_a_film_strip_and_the_run_in_review(studio, page):
 
 
 def test_stop_during_mpc_cancels_it_and_locks_the_stage(studio, page):
-    from tactile_studio.control.episode import list_runs, read_run
+    from tactile_studio.control.records import list_runs, read_run
 
     _start_mpc(page, 200)  # far more than it will run: STOP ends it
     # a few steps in, the strip shows goal | now | the plan's frames over the real frames so far

@@ -140,7 +140,7 @@ def test_the_goal_view_follows_the_captured_goal(studio, page):
 
 
 def test_runs_toward_a_captured_goal_report_mm(studio, page):
-    from tactile_studio.control.episode import list_runs
+    from tactile_studio.control.records import list_runs
 
     page.get_by_role("tab", name="Jobs").click()
     _set_number(page, "Control steps", 3)
@@ -182,7 +182,7 @@ def test_runs_toward_a_captured_goal_report_mm(studio, page):
 
 
 def test_review_shows_the_goal_cost_plot_metrics_and_compares_runs(studio, page):
-    from tactile_studio.control.episode import list_runs
+    from tactile_studio.control.records import list_runs
 
     mpc = next(r for r in list_runs(studio.state.runs_dir) if r.name.startswith("mpc-"))
     page.get_by_role("tab", name="Review").click()

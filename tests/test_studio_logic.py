@@ -12,15 +12,18 @@ import numpy as np
 import pytest
 
 from tactile_studio.cli import STUDIO_PREFIX, build_parser, main
+from tactile_studio.control.goals import GoalStore, decode_goal_image
 from tactile_studio.errors import ConfigError, RecordingError, TactileStudioError
 from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.app import PortBusyError, Studio, StudioConfig, check_port_free, host_warning
-from tactile_studio.studio.goals import GoalStore, decode_goal_image
-from tactile_studio.studio.jobs import Job, JobBusyError, JobRunner, format_eta, status_line
+from tactile_studio.studio.goals import draw_gallery
+from tactile_studio.studio.job_runner import Job, JobBusyError, JobRunner
+from tactile_studio.studio.jobs import format_eta, status_line
 from tactile_studio.studio.jog import format_position
-from tactile_studio.studio.review import episode_strip, list_entries
-from tactile_studio.studio.state import HardwareBusyError, HardwareLock, StudioState
+from tactile_studio.studio.motion import HardwareBusyError, HardwareLock
+from tactile_studio.studio.recordings import episode_strip, list_entries
+from tactile_studio.studio.state import StudioState
 from tactile_studio.studio.strips import as_rgb_uint8, film_strip, frames_grid, thinned
 
 NATIVE = (240, 320)
@@ -70,7 +73,7 @@ def test_goal_store_rename_and_delete(tmp_path):
     assert not list(tmp_path.glob("b.*")) and not list(tmp_path.glob("b_*"))
     with pytest.raises(RecordingError, match="no goal"):
         store.delete("b")
-    assert store.gallery("ball-left").dtype == np.uint8
+    assert draw_gallery(store, "ball-left").dtype == np.uint8
 
 
 def test_upload_validation(tmp_path):
@@ -219,8 +222,8 @@ def _run_job(job, lock=None, on_progress=None):
 
 
 def test_mpc_job_runs_on_the_rig_and_writes_a_run_review_reads(pressed_rig, tmp_path):
-    from tactile_studio.control.episode import read_run
-    from tactile_studio.studio.review import run_view
+    from tactile_studio.control.records import read_run
+    from tactile_studio.studio.recordings import run_view
 
     rig, goal_path = pressed_rig
     lock = HardwareLock()
@@ -251,7 +254,7 @@ def test_mpc_job_runs_on_the_rig_and_writes_a_run_review_reads(pressed_rig, tmp_
 
 
 def test_centroid_job_and_stop_between_steps(pressed_rig, tmp_path):
-    from tactile_studio.control.episode import read_run
+    from tactile_studio.control.records import read_run
 
     rig, goal_path = pressed_rig
     job = job_defs.make_centroid_job(rig, goal_path, steps=2, run_dir=tmp_path / "runs" / "c-1", seed=0)
@@ -287,7 +290,7 @@ def test_centroid_job_and_stop_between_steps(pressed_rig, tmp_path):
 
 def test_stop_during_mpc_keeps_a_cancelled_run(pressed_rig, tmp_path):
     """STOP mid-run: every kind of move the run makes (the contact guard's watched moves too) ends quietly."""
-    from tactile_studio.control.episode import read_run
+    from tactile_studio.control.records import read_run
 
     rig, goal_path = pressed_rig
     rig.world.config.realtime = True  # as in the studio: moves take real time, so STOP can land in one
@@ -553,7 +556,7 @@ def test_studio_starts_with_a_bad_workspace_file_and_names_it(tmp_path, make_bad
         assert named in caplog.text  # the terminal says so too
         assert studio.state.rig is not None  # and the studio works
     if make_bad is _eval_json_list:  # the model stays listed (its strip may be fine); its report says why
-        from tactile_studio.studio.review import model_view
+        from tactile_studio.studio.recordings import model_view
 
         assert "eval.json skipped: holds a list" in model_view(ws / "models" / "m")[1]
 
@@ -629,7 +632,7 @@ def test_goal_images_are_validated_before_decoding(tmp_path, monkeypatch):
     monkeypatch.undo()
     store.save(frame(), name="ok")
     (store.folder / "ok_48x64.png").write_bytes(_png_header_only(20000, 20000))
-    assert store.gallery("ok").dtype == np.uint8
+    assert draw_gallery(store, "ok").dtype == np.uint8
     with pytest.raises(RecordingError, match="20000x20000"):
         store.load("ok", model=True)
 
@@ -735,7 +738,7 @@ def test_a_rig_that_fails_to_reopen_after_lending_is_a_fault_not_lent_forever(tm
 
 # -- issue 12: goals by task, uploads, the goal view, readable strips -----------------------------
 def test_goals_are_offered_by_the_rigs_task(tmp_path):
-    from tactile_studio.studio.goals import offered_goals, truth_from_sidecar
+    from tactile_studio.control.goals import offered_goals, truth_from_sidecar
 
     store = GoalStore(tmp_path)
     store.save(frame(0), name="b", rig="sim:ball", truth={"centroid_mm": [1.0, 2.0]})

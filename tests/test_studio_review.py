@@ -12,14 +12,15 @@ import json
 import numpy as np
 import pytest
 
-from tactile_studio.control.episode import RigSession, RunConfig, final_metrics, read_run, truth_dict
+from tactile_studio.control.episode import RigSession, RunConfig
+from tactile_studio.control.goals import GoalStore, capture_truth
+from tactile_studio.control.records import final_metrics, read_run, truth_dict
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.compare import compare_table, compare_view, distance_curve, group_runs, run_row
-from tactile_studio.studio.goals import GoalStore, capture_truth
-from tactile_studio.studio.jobs import JobRunner
-from tactile_studio.studio.review import list_entries, run_rows, run_view
+from tactile_studio.studio.job_runner import JobRunner
+from tactile_studio.studio.recordings import list_entries, run_rows, run_view
 from tactile_studio.studio.workspace import goal_digest
 
 

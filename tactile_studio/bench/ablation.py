@@ -19,6 +19,7 @@ from pathlib import Path
 from tactile_studio.bench.table1 import LABELS, BenchConfig, run_task
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.rig.sim.bench import EFFECTS
+from tactile_studio.tasks import task_spec
 
 ABLATION_SEED = 2
 SHARED = ("gel", "camera", "stage")  # the effects every task has; each task has its own object's too
@@ -65,7 +66,7 @@ def ablation_markdown(table: dict, controllers: tuple[str, ...]) -> str:
             cells = []
             for name in names:
                 r = row[name][c]
-                if task == "die":
+                if task_spec(task).metric == "face":
                     cells.append("-" if r["success_rate"] is None else f"{100 * r['success_rate']:.0f} %")
                 else:
                     cells.append("-" if r["median_l2_mm"] is None else f"{r['median_l2_mm']:.2f}")

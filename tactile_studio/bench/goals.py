@@ -16,9 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tactile_studio.control.episode import RigSession, RunConfig, truth_dict
+from tactile_studio.control.episode import RigSession, RunConfig
+from tactile_studio.control.records import truth_dict
 from tactile_studio.errors import RecordingError
 from tactile_studio.rig.base import Rig
+from tactile_studio.tasks import task_spec
 
 
 @dataclass(frozen=True)
@@ -74,8 +76,8 @@ def make_goal(rig: Rig, rng: np.random.Generator, *, goal_cfg: GoalConfig | None
 
 
 def default_repositions(rig: Rig) -> tuple[int, int]:
-    """How many lift-reposition-press cycles a goal on ``rig`` may take (see GoalConfig)."""
-    return (0, 1) if rig.task == "stick" and getattr(rig, "level", None) == "bench" else (0, 0)
+    """How many lift-reposition-press cycles a goal on ``rig`` may take (see GoalConfig): the task's."""
+    return task_spec(rig.task).repositions(getattr(rig, "level", None))
 
 
 def _acceptable(truth: dict, start_truth: dict, gc: GoalConfig) -> bool:

@@ -12,7 +12,9 @@ import math
 import cv2
 import numpy as np
 
-# RGB colours of the series, in order (the plot is written as RGB and converted on save).
+from tactile_studio.imageio import write_png  # noqa: F401  (re-exported: table1 writes its figures with it)
+
+# RGB colours of the series, in order (the plot is drawn in RGB; imageio.write_png converts on save).
 COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40))
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -85,9 +87,3 @@ def threshold_plot(series: dict[str, list[float | None]], *, title: str, xlabel:
     region = img[y0:y0 + rot.shape[0], 4:4 + rot.shape[1]]
     region[...] = np.minimum(region, rot[: region.shape[0], : region.shape[1], None])
     return img
-
-
-def write_png(path, image: np.ndarray) -> None:
-    """Write an RGB image as PNG (OpenCV wants BGR)."""
-    if not cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")

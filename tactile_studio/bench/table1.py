@@ -35,20 +35,20 @@ import torch
 
 from tactile_studio.bench.goals import GoalConfig, make_goal
 from tactile_studio.bench.plots import threshold_plot, write_png
-from tactile_studio.control import MPC_PAPER, MPC_PLUS
-from tactile_studio.control.centroid import CentroidConfig, CentroidController
-from tactile_studio.control.episode import RunConfig, RunRecord, run_episode, write_run
-from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.control import MPC_PLUS
+from tactile_studio.control.centroid import CentroidConfig
+from tactile_studio.control.episode import RunConfig, run_episode
+from tactile_studio.control.mpc import MPCConfig
+from tactile_studio.control.records import RunRecord, write_run
+from tactile_studio.control.registry import CONTROLLERS, MPC_CONTROLLERS, build_controller, mpc_config
+from tactile_studio.control.registry import centroid_config as registry_centroid_config
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.model.checkpoint import bundled_name
 from tactile_studio.rig import SIM_TASKS, open_rig, sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS, BenchEffects
+from tactile_studio.tasks import task_spec
 
-CONTROLLERS = ("mpc", "mpc_plus", "centroid", "centroid_p")
-MPC_CONTROLLERS = ("mpc", "mpc_plus")
-PAPER = {"ball": {"mpc": 2.10, "centroid": 2.97}, "stick": {"mpc": 5.31, "centroid": 8.86},
-         "die": {"mpc": 0.866, "centroid": 0.466}}  # Table 1: median L2 mm (ball, stick), success (die)
 LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
           "centroid": "centroid baseline (paper: fixed step)",
           "centroid_p": "proportional centroid (not in the paper)"}
@@ -69,8 +69,8 @@ class BenchConfig:
     run: RunConfig = field(default_factory=RunConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)  # "mpc" runs it with control.MPC_PAPER's fields
     plus: dict = field(default_factory=lambda: dict(MPC_PLUS))  # "mpc_plus": cfg.mpc with these fields
-    centroid_step_mm: float | None = None  # centroid: signed step (sign * step_mm); None: centroid.TASK_STEPS
-    centroid_gain_mm_per_px: float | None = None  # centroid_p: gain; None: the tuned centroid.TASK_GAINS
+    centroid_step_mm: float | None = None  # centroid: signed step (sign * step_mm); None: the task's tuning (tasks.py)
+    centroid_gain_mm_per_px: float | None = None  # centroid_p: gain; None: the task's tuned gain (tasks.py)
     goals: GoalConfig = field(default_factory=GoalConfig)
     save_runs: bool = True
 
@@ -109,25 +109,16 @@ def median_or_none(values: list[float | None]) -> float | None:
 
 
 def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator):
-    if name in MPC_CONTROLLERS:
-        if predictor is None:
-            raise ConfigError(f"the {name} controller needs a predictor (--model)")
-        fields = cfg.plus if name == "mpc_plus" else MPC_PAPER
-        return TactileMPC(predictor, replace(cfg.mpc, **fields), rng=rng, task=cfg.task)
-    return CentroidController(centroid_config(name, cfg))
+    """The benchmark's ``name`` controller (:func:`tactile_studio.control.registry.build_controller`)."""
+    mpc = mpc_config(name, base=cfg.mpc, plus=cfg.plus) if name in MPC_CONTROLLERS else None
+    return build_controller(name, task=cfg.task, level=cfg.level, predictor=predictor, rng=rng, mpc=mpc,
+                            centroid_step_mm=cfg.centroid_step_mm, centroid_gain_mm_per_px=cfg.centroid_gain_mm_per_px)
 
 
 def centroid_config(name: str, cfg: BenchConfig) -> CentroidConfig:
     """The config of ``centroid`` (fixed step) or ``centroid_p`` (proportional) for ``cfg``'s task."""
-    if name == "centroid":
-        step = cfg.centroid_step_mm
-        over = {} if step is None else {"sign": 1 if step > 0 else -1, "step_mm": abs(step)}
-        return CentroidConfig.for_task(cfg.task, mode="fixed", level=cfg.level, **over)
-    if name == "centroid_p":
-        gain = cfg.centroid_gain_mm_per_px
-        over = {} if gain is None else {"gain_mm_per_px": gain}
-        return CentroidConfig.for_task(cfg.task, mode="proportional", level=cfg.level, **over)
-    raise ConfigError(f"no centroid controller named {name!r}")
+    return registry_centroid_config(name, cfg.task, cfg.level, step_mm=cfg.centroid_step_mm,
+                                    gain_mm_per_px=cfg.centroid_gain_mm_per_px)
 
 
 def open_bench_rig(cfg: BenchConfig):
@@ -187,16 +178,17 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
               model_name: str) -> dict:
     """The results dictionary; ``replan_s`` is the paper planner's ("mpc", else "mpc_plus")."""
     controllers = {}
+    by_face = task_spec(cfg.task).metric == "face"  # the die: success = the goal face on top
     for name, eps in per.items():
         success = [e["success"] for e in eps]
         controllers[name] = {
             "median_l2_mm": median_or_none([e["l2_mm"] for e in eps]),
             "median_mse": median_or_none([e["mse"] for e in eps]),
-            "success_rate": (float(np.mean(success)) if cfg.task == "die" and eps else None),
-            "successes": int(sum(bool(s) for s in success)) if cfg.task == "die" else None,
+            "success_rate": (float(np.mean(success)) if by_face and eps else None),
+            "successes": int(sum(bool(s) for s in success)) if by_face else None,
             "p90_l2_mm": _percentile([e["l2_mm"] for e in eps], 90),
             "median_deflection_err_deg": median_or_none([e["deflection_err_deg"] for e in eps])
-            if cfg.task == "stick" else None,
+            if any(e["deflection_err_deg"] is not None for e in eps) else None,
             "episodes": eps,
         }
     by_controller = {name: _replan_summary(v) for name, v in replan.items()}
@@ -209,7 +201,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
         "replan_s": main,
         "replan_s_by_controller": by_controller,
         "date": _dt.date.today().isoformat(),
-        "paper": PAPER[cfg.task],
+        "paper": task_spec(cfg.task).paper,  # Table 1: median L2 mm (ball, stick), success (die)
         "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "mpc_plus": dict(cfg.plus),
                    "horizon": cfg.mpc.horizon_for(cfg.task),
                    "centroid": _centroid_summary("centroid", cfg), "centroid_p": _centroid_summary("centroid_p", cfg),
@@ -241,8 +233,7 @@ def _fmt(value, fmt: str) -> str:
 def table_markdown(all_results: list[dict]) -> str:
     """The paper's Table 1 for the tasks in ``all_results`` (median L2 mm; die: success)."""
     tasks = [r["task"] for r in all_results]
-    heads = {"ball": "ball: median L2 [mm]", "stick": "analog stick: median L2 [mm]", "die": "die: success"}
-    lines = ["| controller | " + " | ".join(heads[t] for t in tasks) + " |",
+    lines = ["| controller | " + " | ".join(task_spec(t).label for t in tasks) + " |",
              "|---|" + "---|" * len(tasks)]
     names = [c for c in CONTROLLERS if any(c in r["controllers"] for r in all_results)]
     for name in names:
@@ -251,7 +242,7 @@ def table_markdown(all_results: list[dict]) -> str:
             c = r["controllers"].get(name)
             if c is None:
                 cells.append("-")
-            elif r["task"] == "die":
+            elif task_spec(r["task"]).metric == "face":
                 cells.append(f"{100 * c['success_rate']:.1f} % ({c['successes']}/{len(c['episodes'])})")
             else:
                 cells.append(_fmt(c["median_l2_mm"], ".2f"))
@@ -318,16 +309,3 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
         text = table_markdown(results)
         atomic_write_bytes(out / "table1.md", lambda f: f.write(text.encode()))
     return results
-
-
-def load_model(name_or_path: str, task: str | None = None):
-    """The predictor for ``--model`` (a bundled name such as ``ball``, or a checkpoint path).
-
-    A model trained for another task than ``task`` is a ConfigError.
-    """
-    try:
-        from tactile_studio.model.checkpoint import load_predictor
-    except ImportError as exc:
-        raise ConfigError(f"no predictor is available to load {name_or_path!r} "
-                          f"(tactile_studio.model.checkpoint: {exc}); train one or use --controller centroid") from None
-    return load_predictor(name_or_path, task=task)

@@ -12,8 +12,8 @@ sensor in the image:
 Every candidate runs on the same ``episodes`` goal/start pairs, drawn from seeds that the
 benchmark never uses (``default_rng([TUNE_SALT, seed, i, k])``), with the benchmark's
 protocol otherwise; the candidate with the lowest median L2 (die: the highest success rate,
-then the lowest median L2) is the task's constant in ``centroid.TASK_STEPS`` (fixed) or
-``centroid.TASK_GAINS`` (proportional). MPC gets no such tuning on the test goals either.
+then the lowest median L2) is the task's constant in its
+:class:`~tactile_studio.tasks.CentroidTuning` (``tactile_studio/tasks.py``). MPC gets no such tuning on the test goals either.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig, sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL
+from tactile_studio.tasks import task_spec
 
 TUNE_SALT = 7919  # keeps the tuning goals disjoint from the benchmark's [seed, i, k] streams
 
@@ -91,7 +92,7 @@ def tune_centroid(task: str, *, mode: str = "fixed", level: str = DEFAULT_LEVEL,
                 l2.append(rec.metrics["l2_mm"])
                 mse.append(rec.metrics["mse"])
                 success.append(rec.metrics["success"])
-            rate = float(np.mean([bool(s) for s in success])) if task == "die" else None
+            rate = float(np.mean([bool(s) for s in success])) if task_spec(task).metric == "face" else None
             score = CentroidScore(mode, float(value), median_or_none(l2), median_or_none(mse), rate)
             scores.append(score)
             if progress is not None:

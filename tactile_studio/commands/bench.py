@@ -8,9 +8,8 @@ import sys
 from pathlib import Path
 
 from tactile_studio.errors import ConfigError
+from tactile_studio.rig import SIM_TASKS as TASKS
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
-
-TASKS = ("ball", "stick", "die")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -87,8 +86,9 @@ def run(args: argparse.Namespace) -> int:
         return _tune(args, tasks)
     if args.ablation:
         return _ablation(args, tasks)
-    from tactile_studio.bench.table1 import load_model, run_bench, table_markdown
+    from tactile_studio.bench.table1 import run_bench, table_markdown
     from tactile_studio.control.mpc import set_threads
+    from tactile_studio.control.registry import load_model
 
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be at least 1, got {args.threads}")
@@ -121,8 +121,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _ablation(args: argparse.Namespace, tasks: list[str]) -> int:
     from tactile_studio.bench.ablation import ablation_markdown, run_ablation
-    from tactile_studio.bench.table1 import load_model
     from tactile_studio.control.mpc import set_threads
+    from tactile_studio.control.registry import load_model
 
     if args.out.exists() and any(args.out.iterdir()):
         raise ConfigError(f"{args.out} already holds files; choose a new --out")

@@ -20,9 +20,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from tactile_studio.bench.model_speed import compare_replan_times
+    from tactile_studio.control.mpc import set_threads
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        set_threads(args.threads)
     rows = compare_replan_times({"fast": args.fast_replans, "paper": args.paper_replans}, samples=args.samples)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"device cpu; CEM 3 x {args.samples} samples, horizon 15")

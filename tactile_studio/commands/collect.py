@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from tactile_studio.data.collect import CollectConfig, collect
+    from tactile_studio.data.collect import Cancelled, CollectConfig, collect
     from tactile_studio.errors import ConfigError
 
     if args.verify and not args.resume:
@@ -61,10 +61,27 @@ def run(args: argparse.Namespace) -> int:
         cancel.set()
         bar.write("stopping after the episodes in flight (they are dropped); written episodes are kept")
 
+    def ask(message: str) -> None:  # rig.toml's [reset] kind = "prompt": a person resets the object
+        if cancel.is_set():  # Ctrl-C came during the lift: ask nobody
+            raise Cancelled
+        bar.clear()
+        handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C must end input() at once
+        try:
+            input(f"{message} — press Enter when done ")
+        except (KeyboardInterrupt, EOFError):
+            cancel.set()
+            bar.write("\nstopping at the reset prompt; written episodes are kept (--resume continues)")
+            raise Cancelled from None
+        finally:
+            signal.signal(signal.SIGINT, handler)
+            bar.refresh()
+        if cancel.is_set():
+            raise Cancelled
+
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         final = collect(args.rig, args.out, cfg, workers=args.workers, resume=args.resume,
-                        progress=on_progress, cancel=cancel, verify=args.verify)
+                        progress=on_progress, cancel=cancel, ask=ask, verify=args.verify)
     finally:
         signal.signal(signal.SIGINT, previous)
         bar.close()

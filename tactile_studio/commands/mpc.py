@@ -8,10 +8,14 @@ studio's Run MPC form starts from; ``--help`` reads them from there.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
+import signal
 import sys
+import threading
 from pathlib import Path
 
+from tactile_studio.control.registry import CONTROLLERS
 from tactile_studio.errors import ConfigError
 
 
@@ -43,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=("mpc", "mpc_plus", "centroid", "centroid_p"), default="mpc",
+    p.add_argument("--controller", choices=CONTROLLERS, default="mpc",
                    help="mpc (default; the paper's planner), mpc_plus (with gradient refinement, an effort penalty "
                    "and offset correction, not in the paper), centroid (the paper's fixed-step baseline) or "
                    "centroid_p (proportional centroid controller, not in the paper)")
@@ -63,36 +67,46 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def build_controller(args: argparse.Namespace, task: str | None, level: str | None = None):
-    """The controller the arguments ask for."""
+def _overrides(args: argparse.Namespace):
+    from tactile_studio.control.registry import PlannerOverrides
 
-    import numpy as np
+    return PlannerOverrides(samples=args.samples, iterations=args.iterations, warm_start=args.warm_start or None,
+                            refine_steps=args.refine_steps, action_penalty=args.action_penalty)
 
-    from tactile_studio.control import MPC_PLUS
-    from tactile_studio.control.centroid import CentroidConfig, CentroidController
-    from tactile_studio.control.mpc import MPCConfig, TactileMPC
 
-    if args.controller in ("centroid", "centroid_p"):
-        mode = "fixed" if args.controller == "centroid" else "proportional"
-        return CentroidController(CentroidConfig.for_task(task, mode=mode, level=level))
-    from tactile_studio.model.checkpoint import bundled_name, load_predictor
-    from tactile_studio.rig import MODEL_SIZE
+@contextlib.contextmanager
+def _ctrl_c_cancels(cancel: threading.Event):
+    """The first Ctrl-C sets ``cancel`` (the run stops before its next move, lifts the sensor and
+    is written); a second one interrupts at once."""
+    def on_sigint(signum, frame):
+        if cancel.is_set():
+            raise KeyboardInterrupt
+        cancel.set()
+        print("\nstopping before the next move: the sensor is lifted and the run so far is written "
+              "(Ctrl-C again to abort at once)", file=sys.stderr, flush=True)
 
-    # The rig's task: a model trained on another object is refused, not run silently.
-    predictor = load_predictor(args.model or bundled_name(task or "ball", level), task=task, image_size=MODEL_SIZE)
-    base = MPCConfig(**MPC_PLUS) if args.controller == "mpc_plus" else MPCConfig()
-    config = base.overridden(
-        warm_start=args.warm_start or None, refine_steps=args.refine_steps, action_penalty=args.action_penalty,
-        cem={"samples": args.samples, "iterations": args.iterations})
-    return TactileMPC(predictor, config,
-                      rng=np.random.default_rng([args.seed, 2]), task=task)
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from tactile_studio.control.episode import RunConfig, goal_from_file, run_episode, write_run
-    from tactile_studio.control.mpc import set_threads
+    from tactile_studio.control.episode import RunConfig, run_episode
+    from tactile_studio.control.records import RunRecord, goal_from_file, write_run
+    from tactile_studio.control.registry import (
+        MPC_CONTROLLERS,
+        build_controller,
+        load_model,
+        mpc_config,
+        planning_threads,
+    )
     from tactile_studio.rig import open_rig
 
     if args.steps < 1:
@@ -102,25 +116,39 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("recordings/runs") / f"{_dt.datetime.now():%Y%m%d-%H%M%S}_{args.controller}"
     if out.exists():
         raise ConfigError(f"{out} already exists; runs are never overwritten")
-    with open_rig(args.rig, seed=args.seed) as rig:
+    planner = args.controller in MPC_CONTROLLERS
+    cancel = threading.Event()
+    with open_rig(args.rig, seed=args.seed) as rig, planning_threads(args.threads) as threads:
+        level = getattr(rig, "level", None)
         goal, warning = goal_from_file(args.goal, rig.sensor.native_size)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
-        controller = build_controller(args, rig.task, getattr(rig, "level", None))
-        if args.controller == "mpc":
-            print(f"torch threads: {set_threads(args.threads)}")
+        predictor = load_model(args.model, rig.task, level) if planner else None
+        controller = build_controller(
+            args.controller, task=rig.task, level=level, predictor=predictor, rng=np.random.default_rng([args.seed, 2]),
+            mpc=mpc_config(args.controller, _overrides(args)) if planner else None)
+        if planner:
+            print(f"torch threads: {threads}")
 
         def on_step(step, answer, frame):
             a = answer.action_mm
             cost = "" if answer.cost is None else f" cost {answer.cost:.5f}"
             print(f"step {step:2d}: action ({a[0]:+.2f}, {a[1]:+.2f}, {a[2]:+.2f}) mm{cost} "
-                  f"({answer.replan_s * 1e3:.0f} ms)")
+                  f"({answer.replan_s * 1e3:.0f} ms)", flush=True)
 
-        record = run_episode(rig, controller, goal, config=RunConfig(steps=args.steps),
-                             rng=np.random.default_rng([args.seed, 1]), progress=on_step)
+        with _ctrl_c_cancels(cancel):
+            record: RunRecord = run_episode(rig, controller, goal, config=RunConfig(steps=args.steps),
+                                            rng=np.random.default_rng([args.seed, 1]), progress=on_step,
+                                            cancel=cancel)
     write_run(out, record)
     m = record.metrics
     replan = record.info.get("replan_s_median")
-    print(f"wrote {out}: final image MSE {m['mse']:.5f}"
-          + (f", median replan {replan:.3f} s" if replan is not None and args.controller == "mpc" else ""))
+    print(f"wrote {out}: {record.steps} steps, final image MSE {m['mse']:.5f}"
+          + (f", median replan {replan:.3f} s" if replan is not None and planner else ""))
+    if record.info.get("stopped"):
+        print(f"the stage stopped the run: {record.info['stopped']}", file=sys.stderr)
+        return 1
+    if record.info.get("cancelled"):
+        print(f"cancelled after {record.steps} of {args.steps} steps", file=sys.stderr)
+        return 130
     return 0

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from tactile_studio.errors import ConfigError
+from tactile_studio.imageio import write_png
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,9 +71,10 @@ def run(args: argparse.Namespace) -> int:
         frame = rig.sensor.read()
         truth = rig.ground_truth()
     image = to_model_image(frame) if args.model else frame
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(args.out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
-        raise ConfigError(f"could not write {args.out}")
+    try:
+        write_png(args.out, image)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot be written ({exc.strerror or exc})") from None
     centroid = "none" if truth.contact_centroid_mm is None else np.array2string(truth.contact_centroid_mm, precision=2, suppress_small=True)
     print(f"wrote {args.out} ({image.shape[1]}x{image.shape[0]}); force {truth.force_n:.2f} N, "
           f"indent {truth.max_indent_mm:.2f} mm, contact area {truth.contact_area_mm2:.1f} mm^2, "

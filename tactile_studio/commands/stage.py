@@ -63,7 +63,8 @@ def _open(spec: str, whole_rig: bool):
     from tactile_studio.rig import open_rig
 
     if spec.strip().endswith(".toml"):
-        from tactile_studio.rig.config import SimStageConfig, load_rig_config, open_stage
+        from tactile_studio.rig.config import SimStageConfig, load_rig_config
+        from tactile_studio.rig.rig_build import open_stage
 
         config = load_rig_config(spec.strip())
         guarded = whole_rig and config.guard is not None

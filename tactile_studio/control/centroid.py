@@ -24,7 +24,7 @@ direction is a signed per-task constant: a ball rolling under the gel moves half
 as the sensor in the world, i.e. its contact moves *opposite* to the sensor in the image
 at half the sensor's speed (gain about -1 mm per model pixel of 0.5 mm); the stick cap is
 dragged along with the sensor and slips, so its contact also moves opposite. The
-constants in :data:`TASK_STEPS` (fixed: sign and step length) and :data:`TASK_GAINS`
+constants in the task registry (:class:`tactile_studio.tasks.CentroidTuning`: sign and step length) and its gain
 (proportional) were chosen by grid searches on held-out goals (``tactile-studio bench
 --tune-centroid [--mode fixed|proportional]``; see docs/control.md for the numbers).
 """
@@ -42,23 +42,15 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import pressure_centroid_px, to_model_image
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL
+from tactile_studio.tasks import task_spec
 
 MODES = ("fixed", "proportional")
-# mode="fixed": (sign, step length in mm) per task, from the grid on held-out goals
-# (docs/control.md). Sign -1: the sensor moves against the image error (the contact moves
-# opposite to the sensor).
-TASK_STEPS: dict[str, tuple[int, float]] = {"ball": (-1, 0.5), "stick": (-1, 0.5), "die": (-1, 0.5)}
+# The tuned settings per task and simulator level live in the task registry
+# (tactile_studio.tasks: CentroidTuning), found by grid searches on held-out goals
+# (`tactile-studio bench --tune-centroid --task all --level LEVEL`, docs/control.md).
+# Sign -1: the sensor moves against the image error (the contact moves opposite to it).
 STEP_GRID = (0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)  # mm, tried with both signs by --tune-centroid
-# mode="proportional": signed sensor displacement (mm) per model pixel of centroid error;
-# from the grid on held-out goals (docs/control.md).
-TASK_GAINS = {"ball": -1.0, "stick": -0.5, "die": -0.25}
 GAIN_GRID = (-2.0, -1.5, -1.0, -0.75, -0.5, -0.25, 0.25, 0.5, 1.0)  # what --tune-centroid tries
-# Tuned per simulator level: the bench level's by the same search on its own held-out goals
-# (`tactile-studio bench --tune-centroid --task all --level bench`, docs/control.md).
-BENCH_TASK_STEPS: dict[str, tuple[int, float]] = {"ball": (-1, 0.5), "stick": (-1, 0.5), "die": (-1, 2.0)}
-BENCH_TASK_GAINS: dict[str, float] = {"ball": -1.0, "stick": -0.25, "die": -0.25}
-LEVEL_TASK_STEPS = {"ideal": TASK_STEPS, "bench": BENCH_TASK_STEPS}
-LEVEL_TASK_GAINS = {"ideal": TASK_GAINS, "bench": BENCH_TASK_GAINS}
 NAMES = {"fixed": "centroid", "proportional": "centroid_p"}  # the controller's name in runs and the benchmark
 
 
@@ -67,9 +59,9 @@ class CentroidConfig:
     """The baseline's settings."""
 
     mode: str = "fixed"  # "fixed": the paper's fixed step length; "proportional": gain * error
-    step_mm: float = 0.5  # fixed: the x/y step length (see TASK_STEPS)
+    step_mm: float = 0.5  # fixed: the x/y step length (tuned: tasks.CentroidTuning)
     sign: int = -1  # fixed: +1 moves the sensor along the image error, -1 against it
-    gain_mm_per_px: float = -1.0  # proportional: signed step length per pixel of error (see TASK_GAINS)
+    gain_mm_per_px: float = -1.0  # proportional: signed step length per pixel of error (tuned: tasks.CentroidTuning)
     max_step_mm: float = 6.0  # longest x/y step, the data's action bound
     deadband_px: float = 0.25  # closer than this to the goal centroid: stay
     floor_frac: float = 0.1  # energy below this fraction of the peak is ignored (sensor noise)
@@ -94,16 +86,11 @@ class CentroidConfig:
     @classmethod
     def for_task(cls, task: str | None, mode: str = "fixed", *, level: str | None = None,
                  **overrides) -> CentroidConfig:
-        """The tuned config of a task (ball, stick, die) in ``mode``, tuned on the simulator
-        ``level`` (default: the default level, the closer to hardware); unknown tasks get the ball's."""
-        level = level or DEFAULT_LEVEL
-        if mode == "fixed":
-            steps = LEVEL_TASK_STEPS[level]
-            sign, step = steps.get(task or "", steps["ball"])
-            tuned = {"sign": sign, "step_mm": step}
-        else:
-            gains = LEVEL_TASK_GAINS[level]
-            tuned = {"gain_mm_per_px": gains.get(task or "", gains["ball"])}
+        """The tuned config of a task in ``mode``, tuned on the simulator ``level`` (default:
+        the default level, the closer to hardware); None (no task named): the generic tuning.
+        An unknown task is a ConfigError."""
+        t = task_spec(task).tuning(level or DEFAULT_LEVEL)
+        tuned = {"sign": t.sign, "step_mm": t.step_mm} if mode == "fixed" else {"gain_mm_per_px": t.gain_mm_per_px}
         return cls(mode=mode, **{**tuned, **overrides})
 
     @property

@@ -37,9 +37,7 @@ from tactile_studio.control.cem import CEM, CEMConfig, shift_plan
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import to_model_image
-
-TASK_HORIZON = {"ball": 15, "stick": 15, "die": 18}  # H of the authors' configs (x action_repeat 3)
-TASK_SAMPLES = {"ball": 400, "stick": 200, "die": 200}  # the authors' configs; the paper text says 100
+from tactile_studio.tasks import task_spec
 
 
 def default_threads(cpu_count: int | None = None) -> int:
@@ -132,7 +130,7 @@ class MPCConfig:
         return dataclasses.replace(self, **changes) if changes else self
 
     def horizon_for(self, task: str | None) -> int:
-        return self.horizon if self.horizon is not None else TASK_HORIZON.get(task or "", 15)
+        return self.horizon if self.horizon is not None else task_spec(task).horizon
 
 
 def frame_weights(horizon: int, last_frame_weight: float) -> np.ndarray:

@@ -11,7 +11,6 @@ callback and stops cleanly when its cancel event is set.
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import threading
@@ -35,38 +34,28 @@ from tactile_studio.data.episodes import (
     write_episode,
     write_meta,
 )
-from tactile_studio.data.resets import ResetHook, default_reset
+from tactile_studio.data.resets import ResetHook, reset_for
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
 from tactile_studio.rig.base import lift
-from tactile_studio.rig.contact import DepthBand, guarded_stage, in_contact, press_to_contact
-
-TASK_ACTIONS = {"ball": 15, "stick": 15, "die": 18}  # episode lengths of the authors' configs
+from tactile_studio.rig.contact import ContactProtocol, DepthBand, guarded_stage, in_contact, press_to_contact
+from tactile_studio.tasks import task_spec
 
 
 @dataclass(frozen=True)
-class CollectConfig:
-    """The exploration protocol. Defaults follow the paper where it says, else sensible."""
+class CollectConfig(ContactProtocol):
+    """The exploration protocol: the contact protocol's settings (shared with controller runs)
+    and collection's own."""
 
     episodes: int = 100
     num_actions: int | None = None  # T per episode; None = the task's (15 ball/stick, 18 die)
     action_repeat: int = 3  # each random action is held for 3 steps, an image every step
-    action_xy_mm: float = 6.0  # +- per step in x and y, as in the paper
-    action_z_mm: float = 0.5  # +- per step in z: a smaller range keeps the finger in contact
-    press_depth_mm: tuple[float, float] = (0.3, 1.0)  # drawn per episode: press past first contact
-    depth_band_mm: tuple[float, float] = (0.15, 1.4)  # z stays this far below first contact
-    start_jitter_mm: float = 2.0  # random x/y offset of the start pose
-    contact_step_mm: float = 0.2  # descent step while looking for contact
-    contact_force_n: float = 0.05  # contact where a load cell reads above this...
-    contact_deviation: float = 6.0  # ...or, without one, the image deviates this much (levels)
-    max_force_n: float = 6.0  # the guard refuses further downward moves above this
-    relief_mm: float = 0.4  # the depth band moves up (too much force) or down (contact lost) by this
-    max_deviation: float = 120.0  # the image-based guard limit (levels), for rigs without force
     save_native: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ConfigError(f"CollectConfig.episodes must be a positive integer, got {self.episodes!r}")
         if self.num_actions is not None and (not isinstance(self.num_actions, int)
@@ -76,24 +65,15 @@ class CollectConfig:
         if not isinstance(self.action_repeat, int) or not 1 <= self.action_repeat <= MAX_ACTIONS:
             raise ConfigError(f"CollectConfig.action_repeat must be an integer from 1 to {MAX_ACTIONS}, "
                               f"got {self.action_repeat!r}")
-        for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm",
-                     "contact_force_n", "contact_deviation", "max_force_n", "max_deviation", "relief_mm"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"CollectConfig.{name} must be a finite number >= 0, got {v!r}")
         for name in ("action_xy_mm", "action_z_mm"):  # what the manifest may hold (read_meta refuses more)
             if getattr(self, name) > MAX_ACTION_MM:
                 raise ConfigError(f"CollectConfig.{name} must be at most {MAX_ACTION_MM:g} mm, got {getattr(self, name)!r}")
-        for name in ("press_depth_mm", "depth_band_mm"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ConfigError(f"CollectConfig.{name} must be (low, high) with 0 <= low <= high, got {(lo, hi)}")
 
     def for_task(self, task: str | None) -> CollectConfig:
         """This config with ``num_actions`` filled in from the task."""
         if self.num_actions is not None:
             return self
-        return replace(self, num_actions=TASK_ACTIONS.get(task or "", 15))
+        return replace(self, num_actions=task_spec(task).episode_actions)
 
 
 @dataclass(frozen=True)
@@ -126,7 +106,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
     cfg = cfg.for_task(rig.task)
     stage = guarded_stage(rig, cfg)
     limits = stage.limits
-    (reset or default_reset(rig))(rig, rng)
+    (reset or reset_for(rig))(rig, rng)
     background = rig.sensor.background()
     start = rig.start_mm if rig.start_mm is not None else np.asarray(stage.position_mm)
     jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
@@ -275,7 +255,8 @@ def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: 
 
 def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 1, resume: bool = False,
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
-            reset: ResetHook | None = None, verify: bool = False) -> Progress:
+            reset: ResetHook | None = None, ask: Callable[[str], None] | None = None,
+            verify: bool = False) -> Progress:
     """Collect ``cfg.episodes`` episodes into ``out_dir``.
 
     Args:
@@ -290,7 +271,9 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
             keeps its ``extra`` and any keys this version does not know.
         progress: called after every episode written.
         cancel: set it to stop after the episodes in flight are dropped.
-        reset: hardware reset hook (see :mod:`tactile_studio.data.resets`); the simulator resets itself.
+        reset: a ready reset hook (see :mod:`tactile_studio.data.resets`); default: the rig's own,
+            :func:`~tactile_studio.data.resets.reset_for` (the simulator's reset, or rig.toml's [reset]).
+        ask: how that default asks a person (``kind = "prompt"``); ``ask(message)`` returns when done.
         verify: with ``resume``, decompress and check every existing file in full (slower).
 
     Returns:
@@ -306,6 +289,7 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
         meta = _meta_for(rig, cfg)
         if workers > 1 and not rig.is_simulated:
             raise ConfigError("several workers need several rigs: use --workers 1 with hardware")
+        reset = reset or reset_for(rig, ask=ask)  # before anything is written: a prompt without ask is refused
         existing = episode_indices(root)
         replaced: list[str] = []
         if (root / "meta.json").exists() or existing:

@@ -26,13 +26,14 @@ import torch
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.model.predictor import PredictorConfig, TactilePredictor
+from tactile_studio.tasks import TASK_NAMES
 
 CHECKPOINT_VERSION = 1
 KIND = "tactile-studio predictor"
 BUNDLED_DIR = Path(__file__).resolve().parents[1] / "assets" / "models"
 # The shipped models: one per task trained on the bench level (named by the task) and the
 # earlier ones, trained on the ideal level (``<task>-ideal``).
-BUNDLED = ("ball", "stick", "die", "ball-ideal", "stick-ideal", "die-ideal")
+BUNDLED = (*TASK_NAMES, *(f"{t}-ideal" for t in TASK_NAMES))
 
 
 def bundled_name(task: str, level: str | None = None) -> str:

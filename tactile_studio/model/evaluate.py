@@ -1,4 +1,4 @@
-"""Held-out evaluation: per-step MSE against copy-last-frame, and film strips (paper Fig. 4)."""
+"""Held-out evaluation: per-step MSE against copy-last-frame, and prediction strips (paper Fig. 4)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from tactile_studio.data.dataset import TrainingWindows
+from tactile_studio.imageio import write_png
 from tactile_studio.model.predictor import TactilePredictor
 
 
@@ -57,8 +58,9 @@ def _max_future(data_dir: Path, context: int) -> int:
     return read_meta(data_dir).num_actions + 1 - context
 
 
-def film_strip(truth: np.ndarray, predicted: np.ndarray, *, scale: int = 2, context: np.ndarray | None = None) -> np.ndarray:
-    """Ground truth above prediction, as in the paper's Fig. 4.
+def prediction_strip(truth: np.ndarray, predicted: np.ndarray, *, scale: int = 2, context: np.ndarray | None = None) -> np.ndarray:
+    """Ground truth above prediction, as in the paper's Fig. 4 (for the training report's ``strip.png``;
+    the studio's goal | now | predicted strip is :func:`tactile_studio.studio.strips.film_strip`).
 
     Args:
         truth: (T, 3, H, W) float in [0, 1].
@@ -87,23 +89,17 @@ def film_strip(truth: np.ndarray, predicted: np.ndarray, *, scale: int = 2, cont
 @torch.no_grad()
 def strip_for_window(model: TactilePredictor, data_dir: Path, index: int = 0, *, split: str = "val",
                      seed: int = 0) -> np.ndarray:
-    """The film strip of one held-out window."""
+    """The prediction strip (:func:`prediction_strip`) of one held-out window."""
     c = model.context_frames
     ds = TrainingWindows(data_dir, split=split, context=c, future=min(15, _max_future(data_dir, c)), seed=seed)
     item = ds[index % len(ds)]
     pred = model.predict(item["context"][None], item["actions"][None])[0]
-    return film_strip(item["future"].numpy(), pred.numpy(), context=item["context"].numpy())
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+    return prediction_strip(item["future"].numpy(), pred.numpy(), context=item["context"].numpy())
 
 
 def write_report(model_dir: Path, data_dir: Path, final) -> dict:
     """After training: evaluate the checkpoint in ``model_dir`` on held-out episodes and write
-    ``eval.json`` (per-step MSE vs copy-last) and ``strip.png`` (a film strip) beside it.
+    ``eval.json`` (per-step MSE vs copy-last) and ``strip.png`` (a prediction strip) beside it.
 
     Args:
         final: the training's last :class:`~tactile_studio.model.train.TrainProgress`.

@@ -27,9 +27,7 @@ from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import check_directory_path
 from tactile_studio.model.checkpoint import read_checkpoint, save_checkpoint
 from tactile_studio.model.predictor import TactilePredictor, config_for
-
-TASK_CONTEXT = {"ball": 2, "stick": 2, "die": 3}  # the authors' context frames
-TASK_SEQUENCE = {"ball": 15, "stick": 15, "die": 18}  # ... and sequence lengths (context + future)
+from tactile_studio.tasks import task_spec
 
 
 @dataclass(frozen=True)
@@ -190,8 +188,9 @@ def train(data_dir: Path, out_dir: Path, cfg: TrainConfig, *, resume: bool = Fal
 
     probe = TrainingWindows(data_dir, split="all", context=1, future=1)
     task = probe.meta.task
-    context = cfg.context or TASK_CONTEXT.get(task or "", 2)
-    sequence = min(cfg.sequence or TASK_SEQUENCE.get(task or "", 15), probe.meta.num_actions + 1)
+    spec = task_spec(task)  # the authors' context frames and sequence lengths (context + future)
+    context = cfg.context or spec.context
+    sequence = min(cfg.sequence or spec.sequence, probe.meta.num_actions + 1)
     windows = {split: TrainingWindows(data_dir, split=split, context=context, future=sequence - context,
                                       val_fraction=cfg.val_fraction, seed=cfg.seed, cache_episodes=10**6)
                for split in ("train", "val")}

@@ -276,13 +276,16 @@ class Rig:
     """
 
     def __init__(self, stage: Stage, sensor: TactileSensor, *, spec: str, task: str | None = None,
-                 start_mm=None):
+                 start_mm=None, reset_config=None):
         self.stage = stage
         self.sensor = sensor
         self.spec = spec
         self.task = task  # "ball", "stick", "die" where known
         # A safe pose just above the object, where collection and runs begin (None: unknown).
         self.start_mm = None if start_mm is None else finite_vector(start_mm, "start pose")
+        # rig.toml's [reset] (a rig.config.ResetConfig): how collection brings the object back on
+        # hardware; None: the default, and always on simulated rigs. Not ``reset``: that is the method.
+        self.reset_config = reset_config
 
     @property
     def is_simulated(self) -> bool:
@@ -307,7 +310,8 @@ class Rig:
         return None
 
     def reset(self, seed: int | np.random.Generator | None = None) -> None:
-        """Bring the task back to its start state (the simulator's reset; hardware: a later hook)."""
+        """Bring the task back to its start state (the simulator's reset; on hardware collection
+        uses the hook that :func:`tactile_studio.data.resets.reset_for` builds from ``reset_config``)."""
         raise NotImplementedError(f"rig {self.spec!r} has no automatic reset")
 
     def close(self) -> None:

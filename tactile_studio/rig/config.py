@@ -1,4 +1,4 @@
-"""``rig.toml``: load and validate a rig description, then open it.
+"""``rig.toml``: load and validate a rig description (:mod:`tactile_studio.rig.rig_build` opens it).
 
 A rig file names a stage and a sensor; either may be ``sim``::
 
@@ -11,6 +11,9 @@ A rig file names a stage and a sensor; either may be ``sim``::
     device = 0
     [guard]                    # optional contact guard
     max_deviation = 60.0
+    [reset]                    # optional: how the object gets back between episodes (hardware)
+    kind = "wait"
+    seconds = 2.0
 
 Every key is checked before any device is opened: unknown keys, wrong types and inverted
 limits are a :class:`~tactile_studio.errors.ConfigError` naming the key. The documented
@@ -21,10 +24,9 @@ from __future__ import annotations
 
 import difflib
 import math
-from dataclasses import dataclass, replace
+import os
+from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 try:
     import tomllib
@@ -32,13 +34,12 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 from tactile_studio.errors import ConfigError
-from tactile_studio.rig.base import Limits, Rig, Stage
-from tactile_studio.rig.camera import CameraConfig, CameraSensor
-from tactile_studio.rig.grbl import GrblConfig, GrblStage
-from tactile_studio.rig.guard import GuardConfig, GuardedStage
+from tactile_studio.rig.base import Limits
+from tactile_studio.rig.camera import CameraConfig
+from tactile_studio.rig.grbl import GrblConfig
+from tactile_studio.rig.guard_config import GuardConfig
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
-
-TASKS = ("ball", "stick", "die")
+from tactile_studio.tasks import TASK_NAMES as TASKS
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,49 @@ class SimSensorConfig:
     offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
+RESET_KINDS = ("wait", "serial", "prompt")
+
+
+def _non_negative(owner: str, name: str, value, what: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+        raise ConfigError(f"{owner}.{name} must be a finite number >= 0 ({what}), got {value!r}")
+
+
+@dataclass(frozen=True)
+class ResetConfig:
+    """How the object gets back to its start between collected episodes on hardware.
+
+    Plain data: :func:`tactile_studio.data.resets.reset_for` turns it into a reset hook.
+    Every kind lifts the sensor first. A simulated rig ignores it (the simulator resets itself).
+    """
+
+    kind: str = "wait"  # "wait", "serial" (a resetter on its own port) or "prompt" (ask at the terminal)
+    seconds: float = 2.0  # wait: how long the ball takes to roll back / the stick to centre, s
+    port: str | None = None  # serial: the resetter's port or a serial_for_url URL (never the stage's)
+    line: str = "RESET"  # serial: the line sent (a newline is added)
+    baud: int = 115200  # serial
+    wait_s: float = 3.0  # serial: how long to wait for the resetter's answer line, s
+
+    def __post_init__(self) -> None:
+        if self.kind not in RESET_KINDS:
+            raise ConfigError(f"ResetConfig.kind must be one of {', '.join(repr(k) for k in RESET_KINDS)}, "
+                              f"got {self.kind!r}")
+        _non_negative("ResetConfig", "seconds", self.seconds, "seconds to wait")
+        _non_negative("ResetConfig", "wait_s", self.wait_s, "seconds to wait for the resetter's answer")
+        if isinstance(self.baud, bool) or not isinstance(self.baud, int) or self.baud <= 0:
+            raise ConfigError(f"ResetConfig.baud must be a positive integer such as 115200, got {self.baud!r}")
+        if not isinstance(self.line, str) or not self.line.strip() or "\n" in self.line.strip() \
+                or "\r" in self.line.strip():
+            raise ConfigError(f"ResetConfig.line must be one non-empty line of text such as \"RESET\", got {self.line!r}")
+        if self.port is not None and (not isinstance(self.port, str) or not self.port.strip()):
+            raise ConfigError(f"ResetConfig.port must name a serial port or URL such as /dev/ttyUSB1, got {self.port!r}")
+        if self.kind == "serial" and self.port is None:
+            raise ConfigError("ResetConfig.port is required for a 'serial' reset: the resetter's own serial port "
+                              "(not the stage's), e.g. /dev/ttyUSB1")
+        object.__setattr__(self, "seconds", float(self.seconds))
+        object.__setattr__(self, "wait_s", float(self.wait_s))
+
+
 @dataclass(frozen=True)
 class RigConfig:
     """A validated rig file."""
@@ -67,6 +111,7 @@ class RigConfig:
     sensor: CameraConfig | SimSensorConfig
     guard: GuardConfig | None
     level: str = DEFAULT_LEVEL  # the simulator level of the simulated parts
+    reset: ResetConfig | None = None  # [reset]; None: the default (a 2 s wait on hardware)
 
 
 
@@ -154,7 +199,10 @@ SIM_STAGE_KEYS = {"kind": _str}
 SIM_SENSOR_KEYS = {"kind": _str, "offset_mm": _vec3}
 GUARD_KEYS = {"enabled": _bool, "max_deviation": _num, "max_force_n": _num, "step_mm": _num, "percentile": _num,
               "gel_stiffness_n_per_mm": _num, "force_step_fraction": _num, "release_fraction": _num}
-TOP_KEYS = ("task", "level", "stage", "sensor", "guard")
+# [reset]: the keys each kind takes (kind is always allowed)
+RESET_KEYS = {"kind": _str, "seconds": _num, "port": _str, "line": _str, "baud": _int, "wait_s": _num}
+RESET_KIND_KEYS = {"wait": ("seconds",), "serial": ("port", "line", "baud", "wait_s"), "prompt": ()}
+TOP_KEYS = ("task", "level", "stage", "sensor", "guard", "reset")
 
 
 def _check_keys(section: str, table, spec: dict, what: str) -> dict:
@@ -224,6 +272,38 @@ def _parse_guard(table) -> GuardConfig | None:
         raise ConfigError(f"[guard]: {exc}") from None
 
 
+def _port_key(port: str) -> str:
+    """A port compared for sameness: device paths through their symlinks (/dev/serial/by-id/...)."""
+    port = port.strip()
+    return port if "://" in port or not port.startswith(("/", "~", ".")) else os.path.realpath(os.path.expanduser(port))
+
+
+def _parse_reset(table, stage: GrblConfig | SimStageConfig) -> ResetConfig:
+    values = _check_keys("reset", table, RESET_KEYS, "[reset]")
+    kind = values.get("kind", "wait")
+    if kind not in RESET_KINDS:
+        raise ConfigError(f"reset.kind must be one of {', '.join(repr(k) for k in RESET_KINDS)}, got {kind!r}: "
+                          "\"wait\" (lift, wait `seconds`), \"serial\" (lift, send `line` to a resetter on `port`) "
+                          "or \"prompt\" (lift, ask at the terminal)")
+    takes = RESET_KIND_KEYS[kind]
+    for key in values:
+        if key != "kind" and key not in takes:
+            owner = next(k for k, keys in RESET_KIND_KEYS.items() if key in keys)
+            allowed = ", ".join(("kind", *takes))
+            raise ConfigError(f"reset.{key} is for kind = {owner!r}, not {kind!r}; a {kind!r} reset takes {allowed}")
+    if kind == "serial":
+        if "port" not in values:
+            raise ConfigError("reset.port is required for a 'serial' reset: give the resetter's own serial port "
+                              "(not the stage's), e.g. port = \"/dev/ttyUSB1\" (or loop://, socket://host:port)")
+        if isinstance(stage, GrblConfig) and _port_key(values["port"]) == _port_key(stage.port):
+            raise ConfigError(f"reset.port {values['port']!r} is the stage's port (stage.port {stage.port!r}); "
+                              "the resetter needs a serial port of its own, e.g. port = \"/dev/ttyUSB1\"")
+    try:
+        return ResetConfig(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"[reset]: {exc}") from None
+
+
 def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
     """Validate a parsed rig table; ConfigError names the file and the key."""
     try:
@@ -241,6 +321,7 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
         stage = _parse_stage(data["stage"])
         sensor = _parse_sensor(data["sensor"])
         guard = _parse_guard(data["guard"]) if "guard" in data else None
+        reset = _parse_reset(data["reset"], stage) if "reset" in data else None
         simulated = isinstance(stage, SimStageConfig) or isinstance(sensor, SimSensorConfig)
         if simulated and task is None:
             raise ConfigError(f"task is required when a part is 'sim': one of {', '.join(TASKS)}")
@@ -249,7 +330,7 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
             raise ConfigError(f"level must be one of {', '.join(LEVELS)} (the simulator's), got {level!r}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard, level=level)
+    return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard, level=level, reset=reset)
 
 
 def load_rig_config(path) -> RigConfig:
@@ -272,125 +353,3 @@ def load_rig_config(path) -> RigConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return parse_rig_config(data, path=str(path))
-
-
-# ---------------------------------------------------------------------- building
-def _open_sim_rig(task: str, level: str, seed) -> Rig:
-    """The simulated rig of ``task`` at ``level``, through the public factory (patched in tests)."""
-    from tactile_studio.rig import factory
-
-    return factory.open_rig(factory.sim_spec(task, level), seed=seed)
-
-
-class SimFollowerSensor:
-    """Simulated tactile images that follow another (real) stage.
-
-    Before each read the simulated stage moves to the real stage's position plus
-    ``offset_mm``, clipped to the simulated stage's limits.
-    """
-
-    def __init__(self, stage: Stage, sim_rig: Rig, offset_mm=(0.0, 0.0, 0.0)):
-        self.stage = stage
-        self.sim_rig = sim_rig
-        self.offset_mm = np.asarray(offset_mm, dtype=float)
-
-    @property
-    def native_size(self) -> tuple[int, int]:
-        return self.sim_rig.sensor.native_size
-
-    def follow(self) -> np.ndarray:
-        """Move the simulated stage under the real one; returns the simulated target (3,) mm."""
-        sim_stage = self.sim_rig.stage
-        target = sim_stage.limits.clip(np.asarray(self.stage.position_mm, dtype=float) + self.offset_mm)
-        sim_stage.move_to(*target)
-        return target
-
-    def read(self) -> np.ndarray:
-        self.follow()
-        return self.sim_rig.sensor.read()
-
-    def background(self) -> np.ndarray:
-        return self.sim_rig.sensor.background()
-
-    def force_n(self) -> float:
-        """The simulated contact force at the followed position (N)."""
-        return _sim_force(self.sim_rig)()
-
-    def close(self) -> None:
-        self.sim_rig.close()
-
-
-class _SimStageRig(Rig):
-    """A camera on the simulated stage: closing releases the whole simulated rig."""
-
-    def __init__(self, sim_rig: Rig, sensor, **kw):
-        super().__init__(sim_rig.stage, sensor, start_mm=getattr(sim_rig, "start_mm", None), **kw)
-        self._sim = sim_rig
-
-    def close(self) -> None:
-        try:
-            self.sensor.close()
-        finally:
-            self._sim.close()
-
-
-def _sim_force(rig: Rig):
-    def force_n() -> float:
-        value = rig.force_n()  # the simulated load cell
-        if value is None:
-            truth = rig.ground_truth()
-            value = truth.force_n if truth is not None else 0.0
-        return float(value)
-
-    return force_n
-
-
-def open_stage(config: RigConfig) -> Stage:
-    """Open only the stage of a real rig file (for the ``stage`` command: no camera needed)."""
-    if isinstance(config.stage, SimStageConfig):
-        raise ConfigError(f"{config.path}: the stage is 'sim'; open the whole rig instead")
-    return GrblStage(config.stage)
-
-
-def build_rig(config: RigConfig, *, seed=0) -> Rig:
-    """Open the devices of a validated rig file. Nothing moves."""
-    spec, task = config.path, config.task
-    sim: Rig | None = None  # where the force comes from the simulator
-    if isinstance(config.stage, SimStageConfig):
-        sim = _open_sim_rig(task, config.level, seed)
-        if isinstance(config.sensor, SimSensorConfig):
-            rig = sim
-        else:
-            try:
-                camera = CameraSensor(config.sensor)
-            except BaseException:
-                sim.close()
-                raise
-            rig = _SimStageRig(sim, camera, spec=spec, task=task)
-        force = _sim_force(sim)
-    else:
-        stage = GrblStage(config.stage)
-        try:
-            if isinstance(config.sensor, SimSensorConfig):
-                sim = _open_sim_rig(task, config.level, seed)
-                sensor = SimFollowerSensor(stage, sim, config.sensor.offset_mm)
-                force = sensor.force_n
-            else:
-                sensor = CameraSensor(config.sensor)
-                force = None
-        except BaseException:
-            stage.close()
-            raise
-        rig = Rig(stage, sensor, spec=spec, task=task, start_mm=config.stage.start_mm)
-    if config.guard is not None:
-        guard = config.guard
-        stiffness = sim.gel_stiffness_n_per_mm if sim is not None else None
-        if guard.gel_stiffness_n_per_mm is None and stiffness is not None:
-            guard = replace(guard, gel_stiffness_n_per_mm=stiffness)  # the force is the simulated gel's
-        rig.stage = GuardedStage(rig.stage, rig.sensor, guard, force_n=force)
-    return rig
-
-
-def open_rig_from_toml(path, *, seed=0) -> Rig:
-    """Validate ``path``, then open its devices (the ``open_rig("rig.toml")`` path)."""
-    return build_rig(load_rig_config(path), seed=seed)

@@ -3,8 +3,9 @@
 The guard for a rig (force where it has a load cell, else image deviation), the contact
 test, pressing down until contact (in steps, or as one slow probing descent), and the
 depth band that follows the object's top.
-Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` carry the settings
-(:class:`ContactSettings`), so both protocols behave the same way on the same rig.
+Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` are a
+:class:`ContactProtocol` (the settings, validated once, here), so both protocols behave the
+same way on the same rig.
 
 :func:`guarded_stage` also serves anything else that moves a rig's stage (manual jogs in
 the studio, scripts)::
@@ -16,28 +17,64 @@ the studio, scripts)::
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from typing import Protocol
+from dataclasses import dataclass
 
 import numpy as np
 
-from tactile_studio.errors import RecordingError
+from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import Rig
-from tactile_studio.rig.guard import GuardConfig, GuardedStage, deviation
-
-
-class ContactSettings(Protocol):
-    contact_step_mm: float  # descent step while looking for contact
-    contact_force_n: float  # contact where a load cell reads above this...
-    contact_deviation: float  # ...or, without one, where the image deviates this much (levels)
-    max_force_n: float  # the guard refuses downward moves above this
-    max_deviation: float  # the image-based guard limit (levels), for rigs without force
-    depth_band_mm: tuple[float, float]  # z stays this far below first contact
-    relief_mm: float  # the band's shift when the force is too high or contact is lost
-
+from tactile_studio.rig.guard import GuardedStage
+from tactile_studio.rig.guard_config import GuardConfig, deviation
 
 DEFAULT_MAX_FORCE_N = 6.0  # the protocols' force limit (CollectConfig, RunConfig)
 DEFAULT_MAX_DEVIATION = 120.0  # their image limit (levels), for rigs without a load cell
+
+
+@dataclass(frozen=True)
+class ContactProtocol:
+    """How an episode starts and which limits every action obeys: the settings data collection
+    and controller runs share (each config is one of these, plus its own fields).
+
+    Defaults follow the paper where it says (the +-6 mm actions), else sensible.
+    """
+
+    action_xy_mm: float = 6.0  # +- per step in x and y, as in the paper
+    action_z_mm: float = 0.5  # +- per step in z: a smaller range keeps the finger in contact
+    press_depth_mm: tuple[float, float] = (0.3, 1.0)  # drawn per episode: press past first contact
+    depth_band_mm: tuple[float, float] = (0.15, 1.4)  # z stays this far below first contact
+    start_jitter_mm: float = 2.0  # random x/y offset of the start pose
+    contact_step_mm: float = 0.2  # descent step while looking for contact
+    contact_force_n: float = 0.05  # contact where a load cell reads above this...
+    contact_deviation: float = 6.0  # ...or, without one, where the image deviates this much (levels)
+    max_force_n: float = DEFAULT_MAX_FORCE_N  # the guard refuses further downward moves above this
+    relief_mm: float = 0.4  # the depth band moves up (too much force) or down (contact lost) by this
+    max_deviation: float = DEFAULT_MAX_DEVIATION  # the image-based guard limit (levels), for rigs without force
+
+    def __post_init__(self) -> None:
+        kind = type(self).__name__
+        for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm",
+                     "contact_force_n", "contact_deviation", "max_force_n", "max_deviation", "relief_mm"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{kind}.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("press_depth_mm", "depth_band_mm"):
+            value = getattr(self, name)
+            try:
+                lo, hi = (float(v) for v in value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{kind}.{name} must be (low, high) in mm, got {value!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+                raise ConfigError(f"{kind}.{name} must be (low, high) with 0 <= low <= high, got {value!r}")
+
+    @property
+    def bounds_mm(self) -> np.ndarray:
+        """(3,) the +- bound of one action per axis, mm."""
+        return np.array([self.action_xy_mm, self.action_xy_mm, self.action_z_mm])
+
+
+ContactSettings = ContactProtocol  # what the functions below read of it
 
 
 def guarded_stage(rig: Rig, cfg: ContactSettings | None = None, *, max_force_n: float | None = None,

@@ -9,8 +9,9 @@ import numpy as np
 from tactile_studio.errors import RigSpecError
 from tactile_studio.rig.base import Rig
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS, check_level
+from tactile_studio.rig.sim.tasks import REGISTRY
 
-SIM_TASKS = ("ball", "stick", "die")
+SIM_TASKS = tuple(REGISTRY)  # the objects the simulator has
 SIM_SPECS = tuple(f"sim:{task}" for task in SIM_TASKS)  # each at the default level; add ``:ideal`` or ``:bench``
 
 
@@ -66,7 +67,7 @@ def open_rig(spec: str = "sim:ball", *, seed: int | np.random.Generator | None =
         path = Path(text).expanduser()
         if not path.is_file():
             raise RigSpecError(f"rig file {spec!r} does not exist")
-        from tactile_studio.rig.config import open_rig_from_toml
+        from tactile_studio.rig.rig_build import open_rig_from_toml
 
         return open_rig_from_toml(path, seed=seed)
     raise RigSpecError(f"unknown rig spec {spec!r}; valid specs are: {', '.join(SIM_SPECS)} "

@@ -22,7 +22,9 @@ carries on sideways at the relieved height, so an episode goes on. A continuous 
 the same checks during its one motion on a :class:`~tactile_studio.rig.base.JoggingStage`.
 
 The guard is written against the :class:`~tactile_studio.rig.base.Stage` and
-:class:`~tactile_studio.rig.base.TactileSensor` protocols only, so it wraps any stage.
+:class:`~tactile_studio.rig.base.TactileSensor` protocols only, so it wraps any stage. Its
+settings (:class:`~tactile_studio.rig.guard_config.GuardConfig`) and the image measure
+(:func:`~tactile_studio.rig.guard_config.deviation`) are in :mod:`~tactile_studio.rig.guard_config`.
 """
 
 from __future__ import annotations
@@ -34,14 +36,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tactile_studio.errors import ConfigError, ContactLimitError
+from tactile_studio.errors import ContactLimitError
 from tactile_studio.rig.base import JoggingStage, Limits, Stage, TactileSensor, WatchedStage, finite_vector
-from tactile_studio.rig.images import to_model_image
+from tactile_studio.rig.guard_config import GuardConfig, deviation
 
 log = logging.getLogger(__name__)
 
 DOWNWARD_TOLERANCE_MM = 0.01  # smaller downward moves pass unguarded (0.03 N at 3.3 N/mm)
-DEFAULT_STEP_MM = 0.25  # the sub-step where the gel's stiffness is unknown (0.8 N at 3.3 N/mm)
 RELIEF_EXTRA_MM = 0.05  # each back-off rises this much past the spring's estimate
 MAX_RELIEF_MOVES = 20  # back-off moves before the guard gives up (the force does not fall)
 MAX_HOLDING_TRIES = 8  # stop-relieve-continue rounds of one move_to_holding_depth
@@ -49,73 +50,6 @@ MAX_HOLDING_TRIES = 8  # stop-relieve-continue rounds of one move_to_holding_dep
 # times per sub-step: the force then passes the limit by a fortieth of it, not a quarter.
 WATCH_CHECKS_PER_SUBSTEP = 10
 FALLBACK_MAX_FEED_MM_MIN = 1000.0  # max_feed_mm_min of a wrapped stage that does not say
-
-
-def _positive(name: str, value, *, upper: float = math.inf, none_ok: bool = False) -> None:
-    if value is None and none_ok:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < upper):
-        bound = "a positive number" if upper == math.inf else f"in (0, {upper:g})"
-        raise ConfigError(f"GuardConfig.{name} must be {bound}{' or None' if none_ok else ''}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class GuardConfig:
-    """When to stop pressing, and how finely to check."""
-
-    max_deviation: float = 60.0  # intensity levels (0-255): the guard's image measure, see deviation()
-    max_force_n: float | None = None  # newtons; used only where a force_n() source is given
-    # The longest sub-step (mm) between two checks. None: derived from the gel's stiffness
-    # where it and the force limit are known, else DEFAULT_STEP_MM. Given and derivable:
-    # the smaller of the two.
-    step_mm: float | None = None
-    gel_stiffness_n_per_mm: float | None = None  # the gel's spring rate, N/mm, where known
-    force_step_fraction: float = 0.25  # one sub-step adds at most this fraction of max_force_n
-    release_fraction: float = 0.25  # after the force limit, back off until this fraction below it
-    percentile: float = 99.0  # deviation is this percentile of the per-pixel change
-
-    def __post_init__(self) -> None:
-        _positive("max_deviation", self.max_deviation)
-        for name in ("max_force_n", "step_mm", "gel_stiffness_n_per_mm"):
-            _positive(name, getattr(self, name), none_ok=True)
-        _positive("force_step_fraction", self.force_step_fraction, upper=1.0)
-        _positive("release_fraction", self.release_fraction, upper=1.0)
-        p = self.percentile
-        if isinstance(p, bool) or not isinstance(p, (int, float)) or not (0 < p <= 100):
-            raise ConfigError(f"GuardConfig.percentile must be in (0, 100], got {p!r}")
-
-    @property
-    def force_step_mm(self) -> float | None:
-        """The travel that adds ``force_step_fraction`` of the force limit, mm (None: unknown)."""
-        if self.max_force_n is None or self.gel_stiffness_n_per_mm is None:
-            return None
-        return self.force_step_fraction * self.max_force_n / self.gel_stiffness_n_per_mm
-
-    @property
-    def substep_mm(self) -> float:
-        """The longest travel between two checks, mm (see ``step_mm``)."""
-        steps = [s for s in (self.step_mm, self.force_step_mm) if s is not None]
-        return min(steps) if steps else DEFAULT_STEP_MM
-
-    @property
-    def release_force_n(self) -> float | None:
-        """The force a back-off goes below, N."""
-        return None if self.max_force_n is None else self.max_force_n * (1.0 - self.release_fraction)
-
-
-def deviation(frame: np.ndarray, background: np.ndarray, *, percentile: float = 99.0) -> float:
-    """How far a frame is from the background, in intensity levels (0-255).
-
-    Both RGB ``uint8 (H, W, 3)`` images are area-downsampled to the model size (which
-    averages out sensor noise), the per-pixel change is the largest channel's absolute
-    difference, and the result is its ``percentile`` (so a small, deep dent counts).
-    """
-    if frame.shape != background.shape:
-        raise ValueError(f"frame {frame.shape} and background {background.shape} differ in shape")
-    a = to_model_image(frame).astype(np.float32)  # (48, 64, 3)
-    b = to_model_image(background).astype(np.float32)
-    change = np.abs(a - b).max(axis=2)  # (48, 64)
-    return float(np.percentile(change, percentile))
 
 
 @dataclass(frozen=True)
@@ -161,7 +95,7 @@ class GuardedStage:
         return self.force_n is not None and self.config.max_force_n is not None
 
     def deviation(self) -> float:
-        """The current frame's deviation from the background (see :func:`deviation`)."""
+        """The current frame's deviation from the background (see :func:`~tactile_studio.rig.guard_config.deviation`)."""
         if self._background is None:
             self._background = self.sensor.background()
         value = deviation(self.sensor.read(), self._background, percentile=self.config.percentile)

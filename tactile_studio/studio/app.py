@@ -171,7 +171,8 @@ class Studio:
 
     def _build(self, server, rig: Rig) -> None:
         from tactile_studio.studio.goals import GoalsPanel
-        from tactile_studio.studio.jobs import JobRunner, JobsPanel
+        from tactile_studio.studio.job_runner import JobRunner
+        from tactile_studio.studio.jobs import JobsPanel
         from tactile_studio.studio.jog import JogPanel
         from tactile_studio.studio.live import LivePanel
         from tactile_studio.studio.review import ReviewPanel

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio import imageio
-from tactile_studio.control.episode import centroid_l2_mm, image_mse
+from tactile_studio.control.records import centroid_l2_mm, image_mse
 from tactile_studio.studio import workspace
 from tactile_studio.studio.curves import Series, plot_curves
 from tactile_studio.studio.strips import PANEL_COLS, PANEL_SCALE, grid, tile, vstack
@@ -152,7 +152,7 @@ def compare_view(rows: list[RunRow], records: list) -> tuple[np.ndarray, np.ndar
 
     Args:
         rows: the goal's runs (:func:`group_runs`), oldest first.
-        records: their :class:`~tactile_studio.control.episode.RunRecord`, same order.
+        records: their :class:`~tactile_studio.control.records.RunRecord`, same order.
     """
     shown = list(zip(rows, records, strict=True))[-MAX_COMPARED:]
     first = len(rows) - len(shown) + 1

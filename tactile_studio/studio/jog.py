@@ -38,7 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.rig.contact import DEFAULT_MAX_FORCE_N
-from tactile_studio.studio.state import JOG_DEADMAN_S, Jog, Sample, StudioState
+from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
+from tactile_studio.studio.state import Sample, StudioState
 
 STEPS_MM = ("0.1", "0.5", "1", "2", "6")
 DEFAULT_STEP_MM = "1"

@@ -22,10 +22,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tactile_studio.control.episode import RunConfig, image_mse
+from tactile_studio.control.episode import RunConfig
+from tactile_studio.control.records import image_mse
 from tactile_studio.errors import RecordingError
 from tactile_studio.rig import to_model_image
-from tactile_studio.rig.guard import deviation
+from tactile_studio.rig.guard_config import deviation
 from tactile_studio.rig.images import pressure_centroid_px
 from tactile_studio.studio.liveimage import LiveImage
 from tactile_studio.studio.state import Sample

@@ -18,6 +18,7 @@ import numpy as np
 
 from tactile_studio.rig import Limits
 from tactile_studio.studio.state import Sample, StudioState
+from tactile_studio.tasks import task_spec
 
 SCALE = 0.1  # scene units per mm (scene in cm)
 BEAM_Z_MM = 95.0  # height of the gantry beam's centre
@@ -106,22 +107,25 @@ class Stage3D:
     def _add_object(self, task: str | None) -> None:
         s = self.scene
         self.object = s.add_frame("/object", show_axes=False)
-        if task == "ball":
+        look = task_spec(task).view
+        if look.kind == "ball":
             self._roots.append(s.add_cylinder("/bowl", radius=30 * SCALE, height=0.6 * SCALE, color=(120, 125, 135),
                                               position=(0, 0, -0.3 * SCALE)))
-            s.add_icosphere("/object/ball", radius=3.5 * SCALE, color=(200, 205, 215), subdivisions=3)
-        elif task == "stick":
-            s.add_cylinder("/object/cap", radius=6 * SCALE, height=3 * SCALE, color=(60, 60, 66),
+            s.add_icosphere("/object/ball", radius=3.5 * SCALE, color=look.color, subdivisions=3)
+        elif look.kind == "stick":
+            s.add_cylinder("/object/cap", radius=6 * SCALE, height=3 * SCALE, color=look.color,
                            position=(0, 0, -1.5 * SCALE))
             s.add_cylinder("/object/shaft", radius=1.6 * SCALE, height=10 * SCALE, color=(90, 90, 96),
                            position=(0, 0, -8 * SCALE))
             self._roots.append(s.add_box("/stick_base", color=(70, 70, 75), dimensions=_mm((24, 24, 4)),
                                          position=_mm((0, 0, 2))))
-        elif task == "die":
+        elif look.kind == "die":
             vertices, faces = die_mesh()
             # vertices and faces straight to viser: colouring a trimesh object needs scipy,
             # which is not a dependency (it crashed the studio at start-up on sim:die)
-            s.add_mesh_simple("/object/die", vertices * SCALE, faces, color=(235, 235, 225), flat_shading=True)
+            s.add_mesh_simple("/object/die", vertices * SCALE, faces, color=look.color, flat_shading=True)
+        elif look.kind != "none":  # an object with no drawing of its own: a marker where it is
+            s.add_box("/object/marker", color=look.color, dimensions=_mm((6, 6, 6)), position=_mm((0, 0, -3)))
 
     def _on_gizmo(self, event) -> None:
         if event.phase == "start":

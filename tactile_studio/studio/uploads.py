@@ -1,6 +1,7 @@
 """Goal uploads: checked before decoding, shown with progress, and never a goal by themselves.
 
-An upload passes :func:`tactile_studio.imageio.decode_image` (the size in bytes, then the
+An upload passes :func:`tactile_studio.control.goals.decode_goal_image` (the goal store's check:
+:func:`tactile_studio.imageio.decode_image` with the upload caps, the size in bytes, then the
 pixel size from the header, both before anything is decoded; grayscale and transparent
 images refused), is resized to the sensor's frame size, and is compared with the sensor's
 no-contact frame: an image that differs from it almost everywhere (noise, a photo of
@@ -16,38 +17,17 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from tactile_studio import imageio
+from tactile_studio.control.goals import MAX_UPLOAD_BYTES, decode_goal_image  # the store's caps and check
 from tactile_studio.errors import RecordingError
 from tactile_studio.rig import to_model_image
 
 log = logging.getLogger(__name__)
 
-MAX_UPLOAD_BYTES = 32 * 1024 * 1024  # a goal is a 240x320 frame; a photo of one is a few MB
-MAX_UPLOAD_PIXELS = 4096 * 4096  # checked from the header before decoding (imageio's cap)
 UNLIKE_FRAME_FRACTION = 0.6  # an upload differing from the no-contact frame over more of its area is suspect
 CHANGED_LEVELS = 25.0  # a model pixel this far (max channel, 0-255) from the background counts as changed
-
-
-def decode_goal_image(content: bytes, filename: str, native_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
-    """Validate an uploaded goal image; returns (RGB uint8 at ``native_size``, warnings).
-
-    The size in bytes and in pixels is checked before anything is decoded
-    (:func:`tactile_studio.imageio.decode_image`).
-
-    Raises:
-        RecordingError: empty, too large, not an image, grayscale, transparent, or undecodable.
-    """
-    rgb = imageio.decode_image(content, repr(filename), max_bytes=MAX_UPLOAD_BYTES, max_pixels=MAX_UPLOAD_PIXELS)
-    warnings = []
-    h, w = native_size
-    if rgb.shape[:2] != (h, w):
-        warnings.append(f"{filename!r} is {rgb.shape[1]}x{rgb.shape[0]}, the sensor's frames are {w}x{h}: resized")
-        interp = cv2.INTER_AREA if rgb.shape[0] > h else cv2.INTER_LINEAR
-        rgb = cv2.resize(rgb, (w, h), interpolation=interp)
-    return rgb, warnings
 
 
 def changed_fraction(frame: np.ndarray, background: np.ndarray) -> float:

@@ -13,60 +13,12 @@ inside a readable zip) is caught where it is opened, and reported the same way.
 
 from __future__ import annotations
 
-import json
 import zipfile
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
 
 from tactile_studio.errors import RecordingError
-
-MAX_JSON_BYTES = 4 * 1024 * 1024  # manifests and reports are a few kB; a huge one is not ours
-
-
-@dataclass(frozen=True)
-class Skipped:
-    """A workspace file that was refused, and why."""
-
-    path: Path
-    reason: str
-
-    def describe(self, root: Path | None = None) -> str:
-        """``runs/x/run.json: holds a list, expected a JSON object`` (the path relative to ``root``)."""
-        shown = self.path
-        if root is not None:
-            try:
-                shown = self.path.relative_to(root)
-            except ValueError:
-                pass
-        return f"{shown.as_posix()}: {self.reason}"
-
-
-def _kind(value) -> str:
-    return {list: "a list", str: "a string", int: "a number", float: "a number", bool: "true/false",
-            type(None): "null"}.get(type(value), type(value).__name__)
-
-
-def read_json_object(path: Path) -> dict:
-    """A JSON file that must hold an object; RecordingError (without the path) says what is wrong."""
-    path = Path(path)
-    try:
-        if path.stat().st_size > MAX_JSON_BYTES:
-            raise RecordingError(f"{path.stat().st_size / 2**20:.0f} MB, too large for a manifest")
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise RecordingError("missing") from None
-    except UnicodeDecodeError:
-        raise RecordingError("not UTF-8 text") from None
-    except OSError as exc:
-        raise RecordingError(f"cannot be read ({exc.strerror or exc})") from None
-    try:
-        data = json.loads(text)
-    except ValueError as exc:
-        raise RecordingError(f"not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise RecordingError(f"holds {_kind(data)}, expected a JSON object")
-    return data
+from tactile_studio.fileio import Skipped, json_kind, read_json_object  # one of each for the package; re-exported
 
 
 def check_npz(path: Path, required: Iterable[str] = ()) -> None:
@@ -135,10 +87,10 @@ def check_run(run_dir: Path) -> None:
         meta = read_json_object(run_dir / "run.json")
         for key in ("controller", "rig"):
             if not isinstance(meta.get(key), str):
-                raise RecordingError(f"{key} must be a string, got {_kind(meta.get(key))}")
+                raise RecordingError(f"{key} must be a string, got {json_kind(meta.get(key))}")
         for key in ("metrics", "info"):
             if meta.get(key) is not None and not isinstance(meta[key], dict):
-                raise RecordingError(f"{key} must be an object, got {_kind(meta[key])}")
+                raise RecordingError(f"{key} must be an object, got {json_kind(meta[key])}")
     except RecordingError as exc:
         raise _FileError(run_dir / "run.json", str(exc)) from None
     try:
@@ -152,7 +104,7 @@ def check_run(run_dir: Path) -> None:
 
 def scan_runs(runs_dir: Path) -> tuple[list[Path], list[Skipped]]:
     """Complete run directories (any depth, hidden ones skipped) that pass :func:`check_run`, newest first."""
-    from tactile_studio.control.episode import list_runs
+    from tactile_studio.control.records import list_runs
 
     runs_dir = Path(runs_dir)
     try:

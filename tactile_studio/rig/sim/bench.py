@@ -156,8 +156,9 @@ class BenchEffects:
     enabled: frozenset[str] = frozenset(EFFECTS)
 
     def part(self, effect: str):
-        """The parameters of ``effect`` where it is enabled, else None (that part stays ideal)."""
-        return getattr(self, effect) if effect in self.enabled else None
+        """The parameters of ``effect`` where it is enabled, else None (that part stays ideal);
+        None too for an object with no bench parameters of its own."""
+        return getattr(self, effect, None) if effect in self.enabled else None
 
 
 def effects_for(level: str) -> BenchEffects | None:
