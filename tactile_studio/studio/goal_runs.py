@@ -52,8 +52,8 @@ def load_run_goal(rig, goal_path: Path) -> RunGoal:
             or the image cannot be a frame of this sensor.
         RecordingError: the image is missing or refused.
     """
+    from tactile_studio.control.goals import GoalStore
     from tactile_studio.errors import RecordingError
-    from tactile_studio.studio.goals import GoalStore
 
     goal_path = Path(goal_path)
     image = _load_goal(rig, goal_path)

@@ -14,19 +14,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tactile_studio.control.goals import (  # re-exported for the studio's modules
+from tactile_studio.control.goals import (
     MAX_UPLOAD_BYTES,
     MAX_UPLOAD_PIXELS,
-    MODEL_SUFFIX,
-    NAME_RE,
     Goal,
     GoalStore,
     capture_truth,
-    decode_goal_image,
     describe_truth,
     offered_goals,
-    task_of_spec,
-    truth_from_sidecar,
 )
 from tactile_studio.errors import RecordingError
 from tactile_studio.fileio import Skipped
@@ -35,9 +30,7 @@ from tactile_studio.studio.state import StudioState
 from tactile_studio.studio.strips import PANEL_COLS, PANEL_SCALE, grid, tile
 from tactile_studio.studio.uploads import PendingUpload, inspect_upload, watch_upload_starts
 
-__all__ = ["MAX_UPLOAD_BYTES", "MAX_UPLOAD_PIXELS", "MODEL_SUFFIX", "NAME_RE", "NONE_OPTION", "Goal", "GoalStore",
-           "GoalsPanel", "capture_truth", "decode_goal_image", "describe_truth", "draw_gallery", "goal_details",
-           "offered_goals", "task_of_spec", "truth_from_sidecar"]
+__all__ = ["NONE_OPTION", "GoalsPanel", "draw_gallery", "goal_details"]
 
 
 def draw_gallery(store: GoalStore, active: str | None, *, cols: int = PANEL_COLS, scale: int = PANEL_SCALE,

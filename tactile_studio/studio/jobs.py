@@ -39,7 +39,7 @@ def format_eta(eta_s: float | None) -> str:
 
 def check_name(kind: str, name: str) -> str:
     """A dataset or model name as typed: one plain folder name (the goals' rule), never a path."""
-    from tactile_studio.studio.goals import NAME_RE
+    from tactile_studio.control.goals import NAME_RE
 
     name = name.strip() if isinstance(name, str) else ""
     if not NAME_RE.match(name):

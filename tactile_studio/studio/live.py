@@ -251,7 +251,7 @@ class LivePanel:
 
     def follow_goals(self, state) -> None:
         """Show the goal view and keep it on the studio's active goal (its rename and delete too)."""
-        from tactile_studio.studio.goals import GoalStore
+        from tactile_studio.control.goals import GoalStore
 
         self.goals_state = state
         self.goal_view.mm_per_px = sensor_mm_per_px(state.rig)
