@@ -40,11 +40,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE)
     args = ap.parse_args()
+    from tactile_studio.imageio import read_image
     from tactile_studio.rig import open_rig
 
     columns = {}
     if args.reference.is_file():
-        columns["real GelSight Mini"] = stats(cv2.imread(str(args.reference))[:, :, ::-1])
+        columns["real GelSight Mini"] = stats(read_image(args.reference))
     else:
         print(f"(no reference frame at {args.reference}: simulated frames only)")
     for level in ("ideal", "bench"):

@@ -27,11 +27,13 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
+from tactile_studio.imageio import read_image
 
 Triple = tuple[float, float, float]
 
@@ -345,13 +347,14 @@ class GelOptics:
         path = self.config.background_path
         if not os.path.isfile(path):
             raise ConfigError(f"OpticsConfig.background_path: no such file {path!r}")
-        bgr = cv2.imread(path, cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ConfigError(f"OpticsConfig.background_path: {path!r} is not a readable image (expected an RGB PNG)")
+        try:
+            rgb = read_image(Path(path))  # the one validated reader: RGB uint8
+        except RecordingError as exc:
+            raise ConfigError(f"OpticsConfig.background_path: {exc} (expected a colour PNG of a no-contact frame)") from None
         h, w = self.native_size
-        if bgr.shape[:2] != (h, w):
-            bgr = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA)
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32)
+        if rgb.shape[:2] != (h, w):
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        return rgb.astype(np.float32)
 
     def _marker_alpha(self) -> np.ndarray:
         """(H, W) float32 coverage of the marker dots, antialiased over about one pixel."""
