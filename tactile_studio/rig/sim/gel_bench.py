@@ -37,6 +37,8 @@ class GelSurface:
         self._mm_per_px = float(mm_per_px)
         self._dashpot = np.zeros(shape_hw, np.float32)  # s per pixel, mm
         self._shown = np.empty(shape_hw, np.float32)
+        self._held = np.empty(shape_hw, np.float32)  # work buffers: fresh arrays per frame cost more than the maths
+        self._pushing = np.empty(shape_hw, bool)
         self._last_t: float | None = None
 
     def reset(self) -> None:
@@ -73,8 +75,14 @@ class GelSurface:
         if dt > 0:  # the interval since the last frame, its contact taken as held throughout
             e_held = np.float32(math.exp(-dt / cfg.relaxation_s))
             e_free = np.float32(math.exp(-dt * (1.0 - cfg.relaxed_fraction) / cfg.relaxation_s))
-            # held by the object, the dashpot follows the depth; free, it creeps back
-            s[:] = np.where(pushed > f * s, pushed + (s - pushed) * e_held, s * e_free)
+            # held by the object (pushed > f s), the dashpot follows the depth; free, it creeps back
+            held, pushing = self._held, self._pushing
+            np.greater(pushed, np.multiply(s, f, out=held), out=pushing)
+            np.subtract(s, pushed, out=held)
+            held *= e_held
+            np.add(pushed, held, out=held)  # pushed + (s - pushed) e_held
+            s *= e_free
+            np.copyto(s, held, where=pushing)
         shown = self._shown
         np.multiply(s, f, out=shown)  # a released surface still pushed in by f * s
         np.maximum(shown, pushed, out=shown)
