@@ -40,7 +40,14 @@ from tactile_studio.control.centroid import CentroidConfig
 from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.control.mpc import MPCConfig
 from tactile_studio.control.records import RunRecord, write_run
-from tactile_studio.control.registry import CONTROLLERS, MPC_CONTROLLERS, build_controller, mpc_config
+from tactile_studio.control.registry import (
+    ALL_CONTROLLERS,
+    CONTROLLERS,
+    MPC_CONTROLLERS,
+    PLANNERS,
+    build_controller,
+    mpc_config,
+)
 from tactile_studio.control.registry import centroid_config as registry_centroid_config
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
@@ -51,9 +58,11 @@ from tactile_studio.tasks import task_spec
 
 LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
           "centroid": "centroid baseline (paper: fixed step)",
-          "centroid_p": "proportional centroid (not in the paper)"}
+          "centroid_p": "proportional centroid (not in the paper)",
+          "oracle": "oracle: the paper's planner with the simulator as its model (a bound, not in the paper)"}
 PLOT_LABELS = {"mpc": "tactile MPC (paper's planner)", "mpc_plus": "tactile MPC+ (not in the paper)",
-               "centroid": "centroid baseline (paper)", "centroid_p": "proportional centroid (not in the paper)"}
+               "centroid": "centroid baseline (paper)", "centroid_p": "proportional centroid (not in the paper)",
+               "oracle": "oracle (the simulator as the model)"}
 
 
 @dataclass(frozen=True)
@@ -84,9 +93,9 @@ class BenchConfig:
                               f"got {self.effects!r} on {self.level!r}")
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise ConfigError(f"BenchConfig.episodes must be a positive integer, got {self.episodes!r}")
-        bad = set(self.controllers) - set(CONTROLLERS)
+        bad = set(self.controllers) - set(ALL_CONTROLLERS)
         if bad or not self.controllers:
-            raise ConfigError(f"BenchConfig.controllers must be some of {CONTROLLERS}, got {self.controllers!r}")
+            raise ConfigError(f"BenchConfig.controllers must be some of {ALL_CONTROLLERS}, got {self.controllers!r}")
         if self.centroid_step_mm is not None and not (math.isfinite(self.centroid_step_mm)
                                                       and self.centroid_step_mm != 0):
             raise ConfigError(f"BenchConfig.centroid_step_mm must be a non-zero signed length, "
@@ -108,11 +117,13 @@ def median_or_none(values: list[float | None]) -> float | None:
     return m if math.isfinite(m) else None
 
 
-def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator):
-    """The benchmark's ``name`` controller (:func:`tactile_studio.control.registry.build_controller`)."""
+def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator, rig=None):
+    """The benchmark's ``name`` controller (:func:`tactile_studio.control.registry.build_controller`);
+    ``rig``: the benchmark's rig (the oracle plans with its physics)."""
     mpc = mpc_config(name, base=cfg.mpc, plus=cfg.plus) if name in MPC_CONTROLLERS else None
     return build_controller(name, task=cfg.task, level=cfg.level, predictor=predictor, rng=rng, mpc=mpc,
-                            centroid_step_mm=cfg.centroid_step_mm, centroid_gain_mm_per_px=cfg.centroid_gain_mm_per_px)
+                            centroid_step_mm=cfg.centroid_step_mm, centroid_gain_mm_per_px=cfg.centroid_gain_mm_per_px,
+                            rig=rig)
 
 
 def centroid_config(name: str, cfg: BenchConfig) -> CentroidConfig:
@@ -139,12 +150,12 @@ def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: s
     """
     out = None if out_dir is None else Path(out_dir)
     per: dict[str, list[dict]] = {c: [] for c in cfg.controllers}
-    replan: dict[str, list[float]] = {c: [] for c in cfg.controllers if c in MPC_CONTROLLERS}
+    replan: dict[str, list[float]] = {c: [] for c in cfg.controllers if c in PLANNERS}
     with open_bench_rig(cfg) as rig:
         for i in range(cfg.episodes):
             goal = make_goal(rig, np.random.default_rng([cfg.seed, i, 0]), goal_cfg=cfg.goals, run_cfg=cfg.run)
             for name in cfg.controllers:
-                controller = make_controller(name, cfg, predictor, np.random.default_rng([cfg.seed, i, 2]))
+                controller = make_controller(name, cfg, predictor, np.random.default_rng([cfg.seed, i, 2]), rig)
                 record = run_episode(rig, controller, goal.image, config=cfg.run,
                                      rng=np.random.default_rng([cfg.seed, i, 1]), goal_truth=goal.truth)
                 record.info.update({"episode": i, "seed": cfg.seed, "goal_attempts": goal.attempts,
@@ -235,7 +246,7 @@ def table_markdown(all_results: list[dict]) -> str:
     tasks = [r["task"] for r in all_results]
     lines = ["| controller | " + " | ".join(task_spec(t).label for t in tasks) + " |",
              "|---|" + "---|" * len(tasks)]
-    names = [c for c in CONTROLLERS if any(c in r["controllers"] for r in all_results)]
+    names = [c for c in ALL_CONTROLLERS if any(c in r["controllers"] for r in all_results)]
     for name in names:
         cells = []
         for r in all_results:

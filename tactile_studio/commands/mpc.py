@@ -15,7 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
-from tactile_studio.control.registry import CONTROLLERS
+from tactile_studio.control.registry import ALL_CONTROLLERS
 from tactile_studio.errors import ConfigError
 
 
@@ -47,10 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="mpc",
+    p.add_argument("--controller", choices=ALL_CONTROLLERS, default="mpc",
                    help="mpc (default; the paper's planner), mpc_plus (with gradient refinement, an effort penalty "
-                   "and offset correction, not in the paper), centroid (the paper's fixed-step baseline) or "
-                   "centroid_p (proportional centroid controller, not in the paper)")
+                   "and offset correction, not in the paper), centroid (the paper's fixed-step baseline), "
+                   "centroid_p (proportional centroid controller, not in the paper) or oracle (simulated rigs: "
+                   "the paper's planner with the simulator as its model, a bound; CEM 2 x 24 by default)")
     p.add_argument("--steps", type=int, default=20, help="control steps (default 20, as the authors)")
     p.add_argument("--samples", type=int, default=None, help="CEM samples per iteration")
     p.add_argument("--iterations", type=int, default=None, help="CEM iterations")
@@ -102,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     from tactile_studio.control.records import RunRecord, goal_from_file, write_run
     from tactile_studio.control.registry import (
         MPC_CONTROLLERS,
+        PLANNERS,
         build_controller,
         load_model,
         mpc_config,
@@ -116,17 +118,18 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or Path("recordings/runs") / f"{_dt.datetime.now():%Y%m%d-%H%M%S}_{args.controller}"
     if out.exists():
         raise ConfigError(f"{out} already exists; runs are never overwritten")
-    planner = args.controller in MPC_CONTROLLERS
+    planner = args.controller in PLANNERS
+    needs_model = args.controller in MPC_CONTROLLERS
     cancel = threading.Event()
     with open_rig(args.rig, seed=args.seed) as rig, planning_threads(args.threads) as threads:
         level = getattr(rig, "level", None)
         goal, warning = goal_from_file(args.goal, rig.sensor.native_size)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
-        predictor = load_model(args.model, rig.task, level) if planner else None
+        predictor = load_model(args.model, rig.task, level) if needs_model else None
         controller = build_controller(
             args.controller, task=rig.task, level=level, predictor=predictor, rng=np.random.default_rng([args.seed, 2]),
-            mpc=mpc_config(args.controller, _overrides(args)) if planner else None)
+            mpc=mpc_config(args.controller, _overrides(args)) if planner else None, rig=rig)
         if planner:
             print(f"torch threads: {threads}")
 

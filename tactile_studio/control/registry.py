@@ -6,7 +6,9 @@ The controllers:
 - ``mpc_plus``: the same with gradient refinement, an effort penalty and offset correction
   (:data:`~tactile_studio.control.MPC_PLUS`; not in the paper);
 - ``centroid``: the paper's baseline, a fixed step along the pressure-centroid error;
-- ``centroid_p``: a proportional centroid controller (not in the paper).
+- ``centroid_p``: a proportional centroid controller (not in the paper);
+- ``oracle`` (simulated rigs only, an extra row, never the headline): the paper's planner with
+  the simulator itself as the model (:mod:`tactile_studio.control.oracle`), at a smaller budget.
 
 Every front end builds its controller with :func:`build_controller` from the same defaults
 (:class:`~tactile_studio.control.mpc.MPCConfig`, the task's tuning in
@@ -28,15 +30,17 @@ from tactile_studio.control import MPC_PAPER, MPC_PLUS, Controller
 from tactile_studio.control.centroid import CentroidConfig, CentroidController
 from tactile_studio.errors import ConfigError
 
-CONTROLLERS = ("mpc", "mpc_plus", "centroid", "centroid_p")
-MPC_CONTROLLERS = ("mpc", "mpc_plus")
+CONTROLLERS = ("mpc", "mpc_plus", "centroid", "centroid_p")  # the benchmark's rows by default
+MPC_CONTROLLERS = ("mpc", "mpc_plus")  # those that need a model
+ALL_CONTROLLERS = (*CONTROLLERS, "oracle")  # and the oracle, on request
+PLANNERS = (*MPC_CONTROLLERS, "oracle")  # those that plan with CEM
 BUNDLED_CHOICE = "bundled"  # a model argument meaning: the bundled model of the rig's task and level
 
 
 def check_controller(name: str) -> str:
     """``name`` if it is a controller, else a ConfigError listing them."""
-    if name not in CONTROLLERS:
-        raise ConfigError(f"unknown controller {name!r}; the controllers are {', '.join(CONTROLLERS)}")
+    if name not in ALL_CONTROLLERS:
+        raise ConfigError(f"unknown controller {name!r}; the controllers are {', '.join(ALL_CONTROLLERS)}")
     return name
 
 
@@ -54,20 +58,26 @@ class PlannerOverrides:
 
 
 def mpc_config(name: str, overrides: PlannerOverrides | None = None, *, base=None, plus: dict | None = None):
-    """The planner config of ``mpc`` or ``mpc_plus``.
+    """The planner config of ``mpc``, ``mpc_plus`` or ``oracle``.
 
     Args:
-        name: ``mpc`` (the paper's planner: :data:`MPC_PAPER`'s fields) or ``mpc_plus``
-            (:data:`MPC_PLUS`'s, or ``plus``'s where given).
+        name: ``mpc`` (the paper's planner: :data:`MPC_PAPER`'s fields), ``mpc_plus``
+            (:data:`MPC_PLUS`'s, or ``plus``'s where given) or ``oracle`` (the paper's planner
+            at :data:`~tactile_studio.control.oracle.ORACLE_BUDGET`).
         overrides: the user's changes, applied last.
         base: the config the fields go into (default ``MPCConfig()``).
     """
     from tactile_studio.control.mpc import MPCConfig
 
-    if name not in MPC_CONTROLLERS:
-        raise ConfigError(f"{name!r} is not a planner; the planners are {', '.join(MPC_CONTROLLERS)}")
+    if name not in PLANNERS:
+        raise ConfigError(f"{name!r} is not a planner; the planners are {', '.join(PLANNERS)}")
     fields = dict(MPC_PLUS if plus is None else plus) if name == "mpc_plus" else dict(MPC_PAPER)
     config = dataclasses.replace(base if base is not None else MPCConfig(), **fields)
+    if name == "oracle":
+        from tactile_studio.control.oracle import ORACLE_BUDGET
+
+        samples = ORACLE_BUDGET["samples"]
+        config = config.overridden(cem={**ORACLE_BUDGET, "elites": min(config.cem.elites, max(2, samples // 2))})
     o = overrides or PlannerOverrides()
     cem = {"samples": o.samples, "iterations": o.iterations, "noise_beta": o.noise_beta}
     if o.samples is not None:
@@ -91,7 +101,7 @@ def centroid_config(name: str, task: str | None, level: str | None, *, step_mm: 
 
 def build_controller(name: str, *, task: str | None, level: str | None = None, predictor=None,
                      rng: np.random.Generator | None = None, mpc=None, centroid_step_mm: float | None = None,
-                     centroid_gain_mm_per_px: float | None = None) -> Controller:
+                     centroid_gain_mm_per_px: float | None = None, rig=None) -> Controller:
     """The controller ``name`` for ``task`` on a simulator ``level`` (None: hardware, tuned as the bench).
 
     Args:
@@ -99,8 +109,15 @@ def build_controller(name: str, *, task: str | None, level: str | None = None, p
         rng: CEM's generator (``mpc``, ``mpc_plus``).
         mpc: the planner config (default :func:`mpc_config` of ``name``).
         centroid_step_mm, centroid_gain_mm_per_px: see :func:`centroid_config`.
+        rig: the simulated rig the run drives (``oracle``: it plans with that rig's physics).
     """
     check_controller(name)
+    if name == "oracle":
+        from tactile_studio.control.oracle import oracle_controller
+
+        if rig is None:
+            raise ConfigError("the oracle plans with the simulator the run drives: it needs the rig")
+        return oracle_controller(rig, mpc if mpc is not None else mpc_config("oracle"), rng=rng, task=task)
     if name in MPC_CONTROLLERS:
         from tactile_studio.control.mpc import TactileMPC
 

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from tactile_studio.errors import StageAlarmError
-from tactile_studio.rig.base import GroundTruth, Limits, Rig, jog_feed
+from tactile_studio.rig.base import GroundTruth, Rig
 from tactile_studio.rig.factory import sim_spec
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, StageBench, check_level
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, check_level
 from tactile_studio.rig.sim.gel_bench import GelSurface
 from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
+from tactile_studio.rig.sim.stage import SimStage
 from tactile_studio.rig.sim.tasks import PixelGrid, make_task
 from tactile_studio.rig.sim.tasks.base import CONTACT_EPS_MM
 from tactile_studio.rig.sim.world import PhysicsConfig, SimWorld
@@ -27,145 +26,6 @@ def pixel_grid(config: OpticsConfig) -> PixelGrid:
     """Sensor-frame pixel centres (mm): columns grow with +x, rows with -y, origin at the centre."""
     h, w, s = config.height_px, config.width_px, config.mm_per_px
     return PixelGrid(x_mm=(np.arange(w) + 0.5 - w / 2) * s, y_mm=(h / 2 - np.arange(h) - 0.5) * s)
-
-
-class SimStage:
-    """The simulated CNC stage. Blocking moves; :meth:`stop` halts a move from any thread.
-
-    It is also a :class:`~tactile_studio.rig.base.WatchedStage`: a check can halt a move
-    part way (the contact guard watches the load cell during every move), and a
-    :class:`~tactile_studio.rig.base.JoggingStage`: one continuous jog at a chosen feed.
-    """
-
-    def __init__(self, world: SimWorld, limits: Limits, mechanics: StageBench | None = None):
-        self._world = world
-        self._limits = limits
-        self._stop = threading.Event()
-        self._state = "idle"
-        self._target_mm = world.carriage_mm()
-        # The bench level's lead screws: the carriage lags a reversal by the backlash and
-        # ends each move with some scatter; the controller counts steps, so it reports where
-        # it sent the carriage (the reading is the carriage plus that error).
-        self._mechanics = mechanics
-        self._error_mm = np.zeros(3)  # reported minus actual
-        self._direction = np.zeros(3)  # the last move's sign per axis
-        self._rng = np.random.default_rng(0)
-
-    def reseed(self, rng: np.random.Generator) -> None:
-        """The scatter's generator (a rig reset); the screws start taken up in +x, +y, +z."""
-        self._rng = rng
-        self._direction = np.ones(3)
-        self._error_mm = np.zeros(3)
-        if self._mechanics is not None:
-            self._error_mm = np.full(3, self._mechanics.backlash_mm / 2.0)
-
-    @property
-    def position_mm(self) -> np.ndarray:
-        """Where the carriage is. The servo sits within ~0.02 mm of its target; the reading
-        is clipped to the travel box so that a position read back is always a valid target.
-        On the bench level, where the controller believes it is (see :meth:`reseed`)."""
-        with self._world.lock:
-            return self._limits.clip(self._world.carriage_mm() + self._error_mm)
-
-    @property
-    def limits(self) -> Limits:
-        return self._limits
-
-    @property
-    def state(self) -> str:
-        return self._state
-
-    def move_by(self, dx: float, dy: float, dz: float) -> None:
-        """Relative move from the last commanded position; refused whole if it would leave the limits."""
-        self._move(self._limits.target_for(self._target_mm, (dx, dy, dz)))
-
-    def move_to(self, x: float, y: float, z: float) -> None:
-        self._move(self._limits.check((x, y, z)))
-
-    def move_to_watched(self, x: float, y: float, z: float, *, stop_when: Callable[[], bool],
-                        every_mm: float) -> bool:
-        """Move to (x, y, z) mm, calling ``stop_when()`` at least every ``every_mm`` of travel
-        and once more after settling; returns False (the stage holds there, idle) as soon as
-        it returns True, True when the move arrived."""
-        return self._move(self._limits.check((x, y, z)), until=stop_when, check_mm=every_mm)
-
-    @property
-    def max_feed_mm_min(self) -> float:
-        return self._world.config.max_feed_mm_min
-
-    def jog_watched(self, x: float, y: float, z: float, *, feed_mm_min: float, stop_when: Callable[[], bool],
-                    every_mm: float = float("inf")) -> bool:
-        """Jog toward (x, y, z) mm as one move that ramps up, cruises at ``feed_mm_min`` and
-        ramps down; ``stop_when()`` runs at least every ``every_mm`` of travel and every 20 ms
-        of simulated time, and halts the carriage where it is when it returns True (False
-        is returned, the stage idle). True when it arrived."""
-        target = self._limits.check((x, y, z))
-        feed = jog_feed(feed_mm_min, self.max_feed_mm_min)
-        return self._move(target, until=stop_when, check_mm=every_mm, jog_feed_mm_min=feed)
-
-    def _move(self, target_mm: np.ndarray, *, until: Callable[[], bool] | None = None,
-              check_mm: float = float("inf"), jog_feed_mm_min: float | None = None) -> bool:
-        if self._state == "locked":
-            raise StageAlarmError("the stage is stopped; call unlock() before moving it again")
-        self._state = "moving"
-        self._target_mm = target_mm
-        try:
-            completed = self._world.move(self._actual_target(target_mm), stop=self._stop, until=until,
-                                         check_mm=check_mm, jog_feed_mm_min=jog_feed_mm_min)
-        except BaseException:
-            self._target_mm = self.position_mm
-            self._state = "idle" if not self._stop.is_set() else "locked"
-            raise
-        if not completed:
-            self._target_mm = self.position_mm
-            if self._stop.is_set():
-                self._state = "locked"
-                raise StageAlarmError("the move was stopped; call unlock() before moving again")
-        self._state = "idle"
-        return completed
-
-    def _actual_target(self, target_mm: np.ndarray) -> np.ndarray:
-        """Where the carriage really goes for a commanded ``target_mm`` (the bench's screws)."""
-        if self._mechanics is None:
-            return target_mm
-        step = np.asarray(target_mm, dtype=float) - self.position_mm
-        moving = np.abs(step) > 1e-9
-        self._direction = np.where(moving, np.sign(step), self._direction)
-        half = self._mechanics.backlash_mm / 2.0
-        scatter = self._rng.normal(0.0, self._mechanics.repeatability_mm, 3) * moving
-        self._error_mm = np.where(moving, self._direction * half - scatter, self._error_mm)
-        return np.asarray(target_mm, dtype=float) - self._error_mm
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._state = "locked"
-
-    def unlock(self) -> None:
-        self._stop.clear()
-        self._target_mm = self.position_mm
-        self._state = "idle"
-
-    def home(self) -> None:
-        """Lift to the top of the travel, then go above the object's start position."""
-        top = self._limits.z_mm[1]
-        here = self._target_mm
-        self.move_to(here[0], here[1], top)
-        start = self._world.task.start_mm
-        self.move_to(start[0], start[1], top)
-
-    def reset_to(self, position_mm) -> None:
-        """Place the carriage without motion (rig resets only)."""
-        self._world.teleport_carriage(np.asarray(position_mm, dtype=float) - self._error_mm)
-        self._target_mm = np.asarray(position_mm, dtype=float)
-
-    def close(self) -> None:
-        self.stop()
-
-    def __enter__(self) -> SimStage:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 class SimSensor:
@@ -232,6 +92,22 @@ class SimSensor:
         if self._background is None:
             self._background = self._camera.background(self._optics.base_levels())
         return self._background.copy()
+
+    def save_state(self) -> tuple:
+        """The sensor's memory: the gel surface's imprint and clock, the camera's time on (its
+        noise draws are its own)."""
+        gel = None if self._gel is None else (self._gel._dashpot.copy(), self._gel._last_t)
+        camera = None if self._camera is None else self._camera._on_time_s
+        return gel, camera, self._background
+
+    def load_state(self, state: tuple) -> None:
+        gel, camera, background = state
+        if self._gel is not None and gel is not None:
+            self._gel._dashpot[:] = gel[0]
+            self._gel._last_t = gel[1]
+        if self._camera is not None and camera is not None:
+            self._camera._on_time_s = camera
+        self._background = None if background is None else background.copy()
 
     def reseed(self, rng: np.random.Generator) -> None:
         """A rig reset: the noise sequence restarts, the gel is at rest, the camera has been on
@@ -317,6 +193,21 @@ class SimRig(Rig):
         z_target = max(stage.limits.z_mm[0], stage.position_mm[2] - depth_mm)
         here = stage.position_mm
         stage.move_to(here[0], here[1], z_target)
+
+    def sim_state(self) -> tuple:
+        """A snapshot of the whole simulated rig (world, stage, sensor memory) that
+        :meth:`set_sim_state` puts back, here or on a twin opened with the same task and level
+        (the oracle planner rolls candidate plans out on a twin). The noise draws are not part
+        of it: a twin's frames differ from this rig's by the sensor's noise."""
+        stage: SimStage = self.stage  # type: ignore[assignment]
+        sensor: SimSensor = self.sensor  # type: ignore[assignment]
+        return self.world.save_state(), stage.save_state(), sensor.save_state()
+
+    def set_sim_state(self, state: tuple) -> None:
+        world, stage_state, sensor_state = state
+        self.world.load_state(world)
+        self.stage.load_state(stage_state)  # type: ignore[attr-defined]
+        self.sensor.load_state(sensor_state)  # type: ignore[attr-defined]
 
     def ground_truth(self) -> GroundTruth:
         qpos, carriage = self.world.snapshot()

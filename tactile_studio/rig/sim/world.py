@@ -308,6 +308,27 @@ class SimWorld:
         if self._history is not None:
             self._history.append((float(self.data.time), self.data.qpos.copy(), self.carriage_mm()))
 
+    def save_state(self) -> tuple:
+        """Everything the world's future depends on: MuJoCo's integration state (time, qpos,
+        qvel, controls, warm start), the gel's dashpot and the state history. For :meth:`load_state`."""
+        with self.lock:
+            spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            mj = np.empty(mujoco.mj_stateSize(self.model, spec))
+            mujoco.mj_getState(self.model, self.data, mj, spec)
+            history = None if self._history is None else [(t, q.copy(), c.copy()) for t, q, c in self._history]
+            return mj, self._dashpot_m, history
+
+    def load_state(self, state: tuple) -> None:
+        """Put the world in a :meth:`save_state` taken from this world or a twin of the same task and level."""
+        mj, dashpot_m, history = state
+        with self.lock:
+            mujoco.mj_setState(self.model, self.data, mj, mujoco.mjtState.mjSTATE_INTEGRATION)
+            mujoco.mj_forward(self.model, self.data)
+            self._set_dashpot(dashpot_m)
+            if self._history is not None:
+                self._history.clear()
+                self._history.extend((t, q.copy(), c.copy()) for t, q, c in history or [])
+
     def _set_dashpot(self, s_m: float) -> None:
         self._dashpot_m = s_m
         if self._relax_fraction > 0:
