@@ -13,10 +13,15 @@ the machine there; it sends nothing.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import signal
 import sys
+import threading
 
 import numpy as np
+
+from tactile_studio.errors import StageAlarmError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,6 +80,42 @@ def _open(spec: str, whole_rig: bool):
     return rig.stage, rig.close
 
 
+class _Stopper:
+    """Ctrl-C during a move: stop the stage from a thread of its own (``stop()`` works from any
+    thread), so that the stop happens even where Python cannot raise KeyboardInterrupt at once
+    (in a garbage-collector callback, say: there it would be printed and dropped)."""
+
+    def __init__(self, stage):
+        self._stage = stage
+        self._thread: threading.Thread | None = None
+
+    @property
+    def requested(self) -> bool:
+        return self._thread is not None
+
+    def __call__(self, signum, frame) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._stage.stop, name="ctrl-c-stop", daemon=True)
+            self._thread.start()
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+
+
+@contextlib.contextmanager
+def _ctrl_c_stops(stage):
+    stopper = _Stopper(stage)
+    if threading.current_thread() is not threading.main_thread():
+        yield stopper
+        return
+    previous = signal.signal(signal.SIGINT, stopper)
+    try:
+        yield stopper
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     stage, close = _open(args.rig, whole_rig=args.action == "jog")
@@ -82,10 +123,14 @@ def run(args: argparse.Namespace) -> int:
         if args.action == "status":
             _print_status(stage, args.rig)
         elif args.action == "jog":
-            try:
-                stage.move_by(args.dx, args.dy, args.dz)
-            except KeyboardInterrupt:
-                stage.stop()
+            with _ctrl_c_stops(stage) as stopper:
+                try:
+                    stage.move_by(args.dx, args.dy, args.dz)
+                except (KeyboardInterrupt, StageAlarmError):
+                    if not stopper.requested:
+                        raise
+            if stopper.requested:
+                stopper.wait()
                 print(f"stopped by Ctrl-C at {_fmt(stage.position_mm)}; state {stage.state} (run "
                       f"`tactile-studio stage --rig {args.rig} unlock` to move again)", file=sys.stderr)
                 return 130
