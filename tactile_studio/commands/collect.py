@@ -8,6 +8,8 @@ import sys
 import threading
 from pathlib import Path
 
+from tactile_studio.commands.sigint import on_ctrl_c
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -78,12 +80,11 @@ def run(args: argparse.Namespace) -> int:
         if cancel.is_set():
             raise Cancelled
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        final = collect(args.rig, args.out, cfg, workers=args.workers, resume=args.resume,
-                        progress=on_progress, cancel=cancel, ask=ask, verify=args.verify)
+        with on_ctrl_c(on_sigint):
+            final = collect(args.rig, args.out, cfg, workers=args.workers, resume=args.resume,
+                            progress=on_progress, cancel=cancel, ask=ask, verify=args.verify)
     finally:
-        signal.signal(signal.SIGINT, previous)
         bar.close()
     print(f"{args.out}: {final.done}/{final.total} episodes; {final.written_now} written in "
           f"{final.elapsed_s:.1f} s ({final.episodes_per_s:.1f} ep/s)")

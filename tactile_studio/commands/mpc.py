@@ -8,13 +8,12 @@ studio's Run MPC form starts from; ``--help`` reads them from there.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime as _dt
-import signal
 import sys
 import threading
 from pathlib import Path
 
+from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.control.registry import ALL_CONTROLLERS
 from tactile_studio.errors import ConfigError
 
@@ -75,7 +74,6 @@ def _overrides(args: argparse.Namespace):
                             refine_steps=args.refine_steps, action_penalty=args.action_penalty)
 
 
-@contextlib.contextmanager
 def _ctrl_c_cancels(cancel: threading.Event):
     """The first Ctrl-C sets ``cancel`` (the run stops before its next move, lifts the sensor and
     is written); a second one interrupts at once."""
@@ -86,14 +84,7 @@ def _ctrl_c_cancels(cancel: threading.Event):
         print("\nstopping before the next move: the sensor is lifted and the run so far is written "
               "(Ctrl-C again to abort at once)", file=sys.stderr, flush=True)
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    return on_ctrl_c(on_sigint)
 
 
 def run(args: argparse.Namespace) -> int:

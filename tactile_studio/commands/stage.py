@@ -15,12 +15,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import signal
 import sys
 import threading
 
 import numpy as np
 
+from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.errors import StageAlarmError
 
 
@@ -106,14 +106,8 @@ class _Stopper:
 @contextlib.contextmanager
 def _ctrl_c_stops(stage):
     stopper = _Stopper(stage)
-    if threading.current_thread() is not threading.main_thread():
+    with on_ctrl_c(stopper):
         yield stopper
-        return
-    previous = signal.signal(signal.SIGINT, stopper)
-    try:
-        yield stopper
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,10 +8,11 @@ there (importing torch only then, so the other commands start quickly).
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 from pathlib import Path
+
+from tactile_studio.commands.sigint import on_ctrl_c
 
 # the options whose default is TrainConfig's field of the same name
 CONFIG_OPTIONS = ("config", "steps", "batch_size", "lr", "lr_decay_steps", "val_every", "seed", "device")
@@ -67,11 +68,10 @@ def run(args: argparse.Namespace) -> int:
         val = f", val {p.val_loss:.5f}" if p.val_loss is not None else ""
         bar.set_postfix_str(f"loss {p.loss:.5f}{val}")
 
-    previous = signal.signal(signal.SIGINT, lambda *a: cancel.set())
     try:
-        final = train(args.data, args.out, cfg, resume=args.resume, progress=on_progress, cancel=cancel)
+        with on_ctrl_c(lambda *a: cancel.set()):
+            final = train(args.data, args.out, cfg, resume=args.resume, progress=on_progress, cancel=cancel)
     finally:
-        signal.signal(signal.SIGINT, previous)
         bar.close()
     if rank != 0:
         return 0

@@ -99,8 +99,8 @@ class RigSession:
 
     def __init__(self, rig: Rig, cfg: RunConfig, *, cancel: threading.Event | None = None):
         self.rig, self.cfg = rig, cfg
-        stage = guarded_stage(rig, cfg)
-        self.stage = stage if cancel is None else _CancellableStage(stage, cancel)
+        self._guarded = guarded_stage(rig, cfg)
+        self.stage = self._guarded if cancel is None else _CancellableStage(self._guarded, cancel)
         self.background = rig.sensor.background()
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
         self.band: DepthBand | None = None
@@ -157,7 +157,7 @@ class RigSession:
         """Lift off after a cancelled run, as :meth:`lift` but never refused by the cancel and never
         after a STOP (a locked stage stays where it is); returns where the stage ended, None if it
         could not move."""
-        stage = getattr(self.stage, "_stage", self.stage)  # the guarded stage, without the cancel check
+        stage = self._guarded  # without the cancel check
         if stage.state == "locked":
             return None
         try:

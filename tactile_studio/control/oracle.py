@@ -87,12 +87,13 @@ class SimulatorModel:
 def oracle_controller(rig, config=None, *, rng: np.random.Generator, task: str | None = None):
     """A :class:`TactileMPC` named ``oracle`` planning through :class:`SimulatorModel` of ``rig``.
 
-    ``config``: an MPCConfig (default: the paper's planner at :data:`ORACLE_BUDGET`). Gradient
-    refinement needs a differentiable model and is refused.
+    ``config``: an MPCConfig (default: the registry's ``mpc_config("oracle")``, the paper's planner
+    at :data:`ORACLE_BUDGET`). Gradient refinement needs a differentiable model and is refused.
     """
-    from tactile_studio.control.mpc import MPCConfig, TactileMPC
+    from tactile_studio.control.mpc import TactileMPC
+    from tactile_studio.control.registry import mpc_config
 
-    config = config or MPCConfig().overridden(cem=dict(ORACLE_BUDGET, elites=min(10, ORACLE_BUDGET["samples"] // 2)))
+    config = config or mpc_config("oracle")
     if config.refine_steps:
         raise ConfigError("the oracle's model (the simulator) is not differentiable: refine_steps must be 0")
     controller = TactileMPC(SimulatorModel(rig), config, rng=rng, task=task or rig.task)

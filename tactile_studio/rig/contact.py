@@ -74,10 +74,8 @@ class ContactProtocol:
         return np.array([self.action_xy_mm, self.action_xy_mm, self.action_z_mm])
 
 
-ContactSettings = ContactProtocol  # what the functions below read of it
 
-
-def guarded_stage(rig: Rig, cfg: ContactSettings | None = None, *, max_force_n: float | None = None,
+def guarded_stage(rig: Rig, cfg: ContactProtocol | None = None, *, max_force_n: float | None = None,
                   max_deviation: float | None = None) -> GuardedStage:
     """The rig's stage behind the contact guard.
 
@@ -101,7 +99,7 @@ def guarded_stage(rig: Rig, cfg: ContactSettings | None = None, *, max_force_n: 
     return GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
 
 
-def in_contact(rig: Rig, background: np.ndarray, cfg: ContactSettings, frame: np.ndarray | None = None) -> bool:
+def in_contact(rig: Rig, background: np.ndarray, cfg: ContactProtocol, frame: np.ndarray | None = None) -> bool:
     """The protocol's contact test: the load cell where there is one, else the image."""
     force = rig.force_n()
     if force is not None:
@@ -110,7 +108,7 @@ def in_contact(rig: Rig, background: np.ndarray, cfg: ContactSettings, frame: np
     return deviation(frame, background) >= cfg.contact_deviation
 
 
-def press_to_contact(stage: GuardedStage, touching: Callable[[], bool], cfg: ContactSettings,
+def press_to_contact(stage: GuardedStage, touching: Callable[[], bool], cfg: ContactProtocol,
                      check: Callable[[], None] | None = None) -> float:
     """Step down by ``cfg.contact_step_mm`` until ``touching()``; returns the z of first contact.
 
@@ -188,7 +186,7 @@ class DepthBand:
             is under the limit), that counts as too much force.
     """
 
-    def __init__(self, z_contact_mm: float, cfg: ContactSettings, z_limits: tuple[float, float], *,
+    def __init__(self, z_contact_mm: float, cfg: ContactProtocol, z_limits: tuple[float, float], *,
                  guard: GuardedStage | None = None):
         self.cfg, self.z_limits, self.guard = cfg, z_limits, guard
         self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])

@@ -104,6 +104,16 @@ class BenchCamera:
         self._on_time_s = float(rng.uniform(0.0, self.config.max_on_time_s))
         self._rng = np.random.default_rng(int(rng.integers(0, 2**63 - 1)))
 
+    @property
+    def on_time_s(self) -> float:
+        """How long the sensor had been on at the last reseed, s (the LEDs' warm-up); settable, so a
+        twin camera can be put in this one's state (its noise draws stay its own)."""
+        return self._on_time_s
+
+    @on_time_s.setter
+    def on_time_s(self, value: float) -> None:
+        self._on_time_s = float(value)
+
     def gains(self, t_s: float) -> np.ndarray:
         """(3,) float32 R, G, B illumination relative to power-on, ``t_s`` s after the last reseed."""
         on_time_s = self._on_time_s + max(float(t_s), 0.0)

@@ -41,6 +41,15 @@ class GelSurface:
         self._pushing = np.empty(shape_hw, bool)
         self._last_t: float | None = None
 
+    def save_state(self) -> tuple:
+        """The imprint memory and its clock, for :meth:`load_state` (here or on a twin's gel)."""
+        return self._dashpot.copy(), self._last_t
+
+    def load_state(self, state: tuple) -> None:
+        dashpot, last_t = state
+        self._dashpot[:] = dashpot
+        self._last_t = last_t
+
     def reset(self) -> None:
         """A rested gel (a rig reset)."""
         self._dashpot.fill(0.0)

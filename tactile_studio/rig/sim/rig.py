@@ -96,17 +96,16 @@ class SimSensor:
     def save_state(self) -> tuple:
         """The sensor's memory: the gel surface's imprint and clock, the camera's time on (its
         noise draws are its own)."""
-        gel = None if self._gel is None else (self._gel._dashpot.copy(), self._gel._last_t)
-        camera = None if self._camera is None else self._camera._on_time_s
+        gel = None if self._gel is None else self._gel.save_state()
+        camera = None if self._camera is None else self._camera.on_time_s
         return gel, camera, self._background
 
     def load_state(self, state: tuple) -> None:
         gel, camera, background = state
         if self._gel is not None and gel is not None:
-            self._gel._dashpot[:] = gel[0]
-            self._gel._last_t = gel[1]
+            self._gel.load_state(gel)
         if self._camera is not None and camera is not None:
-            self._camera._on_time_s = camera
+            self._camera.on_time_s = camera
         self._background = None if background is None else background.copy()
 
     def reseed(self, rng: np.random.Generator) -> None:
