@@ -137,10 +137,12 @@ def test_bench_command_runs_a_subset_and_reports_threads(tmp_path, capsys):
     finally:
         torch.set_num_threads(before)
     out = capsys.readouterr().out
-    assert "torch threads: 1" in out and "proportional centroid (not in the paper)" in out
+    assert "workers: 1, torch threads each: 1" in out and "proportional centroid (not in the paper)" in out
     results = json.loads((tmp_path / "b" / "results.json").read_text())
     check_schema(results, "ball", 1, ("centroid_p",))
     assert main(["bench", "--task", "ball", "--threads", "0", "--out", str(tmp_path / "c")]) == 2
+    assert main(["bench", "--task", "ball", "--workers", "0", "--out", str(tmp_path / "c")]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
 
 
 def test_front_ends_start_from_the_tuned_mpc_config():
@@ -158,7 +160,7 @@ def test_front_ends_start_from_the_tuned_mpc_config():
 
 
 def test_mpc_plus_row_is_the_tuned_planner_and_mpc_the_papers():
-    from tactile_studio.bench.table1 import make_controller
+    from tactile_studio.bench.trials import make_controller
     from tactile_studio.cli import build_parser
     from tactile_studio.commands.bench import _config
     from tactile_studio.control import MPC_PAPER, MPC_PLUS
@@ -216,3 +218,32 @@ def test_the_ablation_runs_each_effect_alone_and_writes_its_table(tmp_path):
     assert "| ball | centroid baseline" in text and json.loads((tmp_path / "ablation.json").read_text()) == table
     with pytest.raises(ConfigError, match="effects"):
         BenchConfig(level="ideal", effects=("gel",))
+
+
+def test_trials_in_worker_processes_give_the_same_numbers_and_runs_as_one_process(tmp_path):
+    """Each trial restarts the rig from its own seeds, so the order and the process do not matter:
+    two spawned workers on the bench level give what one process gives, run folders included."""
+    with open_rig("sim:ball") as rig:
+        predictor = ShiftPredictor(background=rig.sensor.background())
+    cfg = BenchConfig(task="ball", level="bench", episodes=3, seed=5, controllers=("mpc", "centroid"),
+                      run=RunConfig(steps=3), mpc=MPCConfig(cem=CEMConfig(samples=12, iterations=2)))
+    heard = []
+    one = run_task(cfg, predictor, tmp_path / "one", workers=1)
+    two = run_task(cfg, predictor, tmp_path / "two", workers=2,
+                   progress=lambda task, i, name, entry: heard.append((task, i, name, entry["l2_mm"])))
+    for name in cfg.controllers:
+        assert two["controllers"][name]["episodes"] == one["controllers"][name]["episodes"]
+    assert sorted(heard) == sorted(("ball", i, name, e["l2_mm"]) for name in cfg.controllers
+                                   for i, e in enumerate(one["controllers"][name]["episodes"]))
+    assert two["replan_s_by_controller"]["mpc"]["count"] == one["replan_s_by_controller"]["mpc"]["count"] == 3 * 2
+    for i in range(3):
+        a, b = (read_run(tmp_path / d / "runs" / "mpc" / f"ep_{i:03d}") for d in ("one", "two"))
+        np.testing.assert_array_equal(a.goal, b.goal)
+        np.testing.assert_array_equal(a.arrays["positions_mm"], b.arrays["positions_mm"])
+
+
+def test_bench_workers_are_checked():
+    from tactile_studio.bench.trials import run_trials
+
+    with pytest.raises(ConfigError, match="workers must be a positive integer"):
+        run_trials(BenchConfig(episodes=1, controllers=("centroid",)), None, None, workers=0)

@@ -32,7 +32,7 @@ def variants(task: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
 
 
 def run_ablation(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str, str], object] | None,
-                 progress: Callable[[str, str], None] | None = None) -> dict:
+                 progress: Callable[[str, str], None] | None = None, workers: int = 1) -> dict:
     """Every variant of :func:`variants` on every task; writes ``ablation.json`` and ``ablation.md``."""
     from tactile_studio.model.checkpoint import bundled_name
 
@@ -44,7 +44,7 @@ def run_ablation(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Ca
             predictor = load(bundled_name(task, "bench"), task)
         for name, effects in variants(task):
             cfg = replace(base, task=task, level="bench", effects=effects, seed=ABLATION_SEED, save_runs=False)
-            result = run_task(cfg, predictor, None, model_name=bundled_name(task, "bench"))
+            result = run_task(cfg, predictor, None, model_name=bundled_name(task, "bench"), workers=workers)
             table.setdefault(task, {})[name] = {
                 c: {"median_l2_mm": r["median_l2_mm"], "success_rate": r["success_rate"]}
                 for c, r in result["controllers"].items()}

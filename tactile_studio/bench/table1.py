@@ -14,6 +14,8 @@ Per episode ``i`` of a task (seeds are lists, so every stream is independent)::
         run_episode(...)
     CEM    = default_rng([seed, i, 2])
 
+(:mod:`tactile_studio.bench.trials` runs the trials, here or in worker processes.)
+
 Metrics (from the simulator's true indentation maps): L2 (mm) between the pressure
 centroids of the final and the goal frame, the final-image MSE at 48x64, and for the die
 success = the goal face on top. ``results.json`` keeps the issue's schema (and adds
@@ -33,27 +35,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tactile_studio.bench.goals import GoalConfig, make_goal
+from tactile_studio.bench.goals import GoalConfig
 from tactile_studio.bench.plots import threshold_plot, write_png
+from tactile_studio.bench.trials import Trial, run_trials
 from tactile_studio.control import MPC_PLUS
 from tactile_studio.control.centroid import CentroidConfig
-from tactile_studio.control.episode import RunConfig, run_episode
+from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.mpc import MPCConfig
-from tactile_studio.control.records import RunRecord, write_run
 from tactile_studio.control.registry import (
     ALL_CONTROLLERS,
     CONTROLLERS,
     MPC_CONTROLLERS,
     PLANNERS,
-    build_controller,
-    mpc_config,
 )
 from tactile_studio.control.registry import centroid_config as registry_centroid_config
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.model.checkpoint import bundled_name
-from tactile_studio.rig import SIM_TASKS, open_rig, sim_spec
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS, BenchEffects
+from tactile_studio.rig import SIM_TASKS, sim_spec
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS
 from tactile_studio.tasks import task_spec
 
 LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
@@ -105,7 +105,7 @@ class BenchConfig:
         replace(self.mpc, **self.plus)  # MPCConfig checks the values
 
 
-Progress = Callable[[str, int, str, RunRecord], None]  # (task, episode, controller, record)
+Progress = Callable[[str, int, str, dict], None]  # (task, episode, controller, its entry: l2_mm, mse, success...)
 
 
 def median_or_none(values: list[float | None]) -> float | None:
@@ -117,62 +117,32 @@ def median_or_none(values: list[float | None]) -> float | None:
     return m if math.isfinite(m) else None
 
 
-def make_controller(name: str, cfg: BenchConfig, predictor, rng: np.random.Generator, rig=None):
-    """The benchmark's ``name`` controller (:func:`tactile_studio.control.registry.build_controller`);
-    ``rig``: the benchmark's rig (the oracle plans with its physics)."""
-    mpc = mpc_config(name, base=cfg.mpc, plus=cfg.plus) if name in MPC_CONTROLLERS else None
-    return build_controller(name, task=cfg.task, level=cfg.level, predictor=predictor, rng=rng, mpc=mpc,
-                            centroid_step_mm=cfg.centroid_step_mm, centroid_gain_mm_per_px=cfg.centroid_gain_mm_per_px,
-                            rig=rig)
-
-
 def centroid_config(name: str, cfg: BenchConfig) -> CentroidConfig:
     """The config of ``centroid`` (fixed step) or ``centroid_p`` (proportional) for ``cfg``'s task."""
     return registry_centroid_config(name, cfg.task, cfg.level, step_mm=cfg.centroid_step_mm,
                                     gain_mm_per_px=cfg.centroid_gain_mm_per_px)
 
 
-def open_bench_rig(cfg: BenchConfig):
-    """The benchmark's rig: ``sim:<task>:<level>``, or the bench level with only ``cfg.effects``."""
-    if cfg.effects is None:
-        return open_rig(sim_spec(cfg.task, cfg.level), seed=cfg.seed)
-    from tactile_studio.rig.sim.rig import open_sim_rig
-
-    return open_sim_rig(cfg.task, level="bench", seed=cfg.seed, effects=BenchEffects(enabled=frozenset(cfg.effects)))
-
-
 def run_task(cfg: BenchConfig, predictor, out_dir: Path | None, *, model_name: str = "",
-             progress: Progress | None = None) -> dict:
+             progress: Progress | None = None, workers: int = 1) -> dict:
     """Run one task's benchmark; write results.json, table1.md and plots to ``out_dir`` (if given).
+
+    ``workers`` processes run the trials in parallel, with the same results
+    (:mod:`tactile_studio.bench.trials`).
 
     Returns:
         The results dictionary (the schema of ``results.json``).
     """
     out = None if out_dir is None else Path(out_dir)
-    per: dict[str, list[dict]] = {c: [] for c in cfg.controllers}
-    replan: dict[str, list[float]] = {c: [] for c in cfg.controllers if c in PLANNERS}
-    with open_bench_rig(cfg) as rig:
-        for i in range(cfg.episodes):
-            goal = make_goal(rig, np.random.default_rng([cfg.seed, i, 0]), goal_cfg=cfg.goals, run_cfg=cfg.run)
-            for name in cfg.controllers:
-                controller = make_controller(name, cfg, predictor, np.random.default_rng([cfg.seed, i, 2]), rig)
-                record = run_episode(rig, controller, goal.image, config=cfg.run,
-                                     rng=np.random.default_rng([cfg.seed, i, 1]), goal_truth=goal.truth)
-                record.info.update({"episode": i, "seed": cfg.seed, "goal_attempts": goal.attempts,
-                                    "start_truth": goal.start_truth})
-                run_dir = None
-                if out is not None and cfg.save_runs:
-                    run_dir = write_run(out / "runs" / name / f"ep_{i:03d}", record)
-                m = record.metrics
-                final = m.get("final_truth") or {}
-                per[name].append({"l2_mm": m["l2_mm"], "mse": m["mse"], "success": m["success"],
-                                  "goal_face": goal.truth["die_top_face"], "final_face": final.get("die_top_face"),
-                                  "deflection_err_deg": m.get("deflection_err_deg"),
-                                  "run": None if run_dir is None else str(run_dir.relative_to(out))})
-                if name in replan:
-                    replan[name].extend(record.arrays["replan_s"][record.arrays["planned"]].tolist())
-                if progress is not None:
-                    progress(cfg.task, i, name, record)
+
+    def heard(trial: Trial) -> None:
+        if progress is not None:
+            for name, entry in trial.entries.items():
+                progress(cfg.task, trial.index, name, entry)
+
+    trials = run_trials(cfg, predictor, out, workers=workers, on_trial=heard)
+    per = {c: [t.entries[c] for t in trials] for c in cfg.controllers}
+    replan = {c: [s for t in trials for s in t.replan_s[c]] for c in cfg.controllers if c in PLANNERS}
     results = summarise(cfg, per, replan, model_name)
     if out is not None:
         write_outputs(out, [results])
@@ -300,7 +270,7 @@ def write_outputs(out: Path, all_results: list[dict]) -> None:
 
 
 def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Callable[[str, str], object] | None,
-              model: str | None = None, progress: Progress | None = None) -> list[dict]:
+              model: str | None = None, progress: Progress | None = None, workers: int = 1) -> list[dict]:
     """Run several tasks; ``load(name_or_path, task)`` gives each task's predictor (default: the
     task's bundled model for the level, :func:`~tactile_studio.model.checkpoint.bundled_name`).
 
@@ -315,7 +285,7 @@ def run_bench(tasks: list[str], base: BenchConfig, out_dir: Path, *, load: Calla
         wants_model = any(c in MPC_CONTROLLERS for c in cfg.controllers)
         predictor = load(name, task) if (wants_model and load is not None) else None
         folder = out if len(tasks) == 1 else out / task
-        results.append(run_task(cfg, predictor, folder, model_name=name, progress=progress))
+        results.append(run_task(cfg, predictor, folder, model_name=name, progress=progress, workers=workers))
     if len(tasks) > 1:
         text = table_markdown(results)
         atomic_write_bytes(out / "table1.md", lambda f: f.write(text.encode()))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -44,8 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the mpc_plus controller without its output-disturbance (offset) correction")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes running episodes in parallel, with the same results (default: one per core, "
+                        f"here {default_workers()})")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
+                   help="torch intra-op threads per worker (default: 1 on a machine with <= 2 cores, else half "
+                        "the cores each worker has)")
     p.add_argument("--tune-centroid", action="store_true",
                    help="instead: grid-search the baseline's step length (fixed) and/or gain (proportional) "
                    "on held-out goals and print the scores")
@@ -55,6 +60,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tune-mode", choices=("fixed", "proportional", "both"), default="both",
                    help="with --tune-centroid: which centroid mode to tune (default both)")
     p.set_defaults(func=run)
+
+
+def default_workers() -> int:
+    """One benchmark worker per core."""
+    return max(1, os.cpu_count() or 1)
+
+
+def _parallelism(args: argparse.Namespace) -> tuple[int, int]:
+    """(workers, torch threads per worker) from --workers and --threads, checked."""
+    from tactile_studio.control.mpc import default_threads
+
+    workers = default_workers() if args.workers is None else args.workers
+    if workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {workers}")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be at least 1, got {args.threads}")
+    cores = max(1, (os.cpu_count() or 1) // workers)
+    return workers, args.threads if args.threads is not None else default_threads(cores)
 
 
 def _config(args: argparse.Namespace):
@@ -90,26 +113,27 @@ def run(args: argparse.Namespace) -> int:
     from tactile_studio.control.mpc import set_threads
     from tactile_studio.control.registry import load_model
 
-    if args.threads is not None and args.threads < 1:
-        raise ConfigError(f"--threads must be at least 1, got {args.threads}")
+    workers, threads = _parallelism(args)
     if args.out.exists() and any(args.out.iterdir()):
         raise ConfigError(f"{args.out} already holds files; choose a new --out")
     base = _config(args)
-    threads = set_threads(args.threads)
+    workers = min(workers, base.episodes)
+    threads = set_threads(threads)
     bar = tqdm(total=len(tasks) * base.episodes * len(base.controllers), unit="run", dynamic_ncols=True,
                file=sys.stdout)
 
-    def on_run(task, episode, controller, record):
+    def on_run(task, episode, controller, entry):
         bar.update(1)
-        l2 = record.metrics["l2_mm"]
+        l2 = entry["l2_mm"]
         bar.set_postfix_str(f"{task} ep {episode} {controller}: L2 {'n/a' if l2 is None else f'{l2:.2f}'} mm")
 
     try:
-        results = run_bench(tasks, base, args.out, load=load_model, model=args.model, progress=on_run)
+        results = run_bench(tasks, base, args.out, load=load_model, model=args.model, progress=on_run,
+                            workers=workers)
     finally:
         bar.close()
     print(table_markdown(results))
-    print(f"torch threads: {threads}")
+    print(f"workers: {workers}, torch threads each: {threads}")
     for r in results:
         for name, s in r["replan_s_by_controller"].items():
             if s["median"] is not None:
@@ -124,11 +148,12 @@ def _ablation(args: argparse.Namespace, tasks: list[str]) -> int:
     from tactile_studio.control.mpc import set_threads
     from tactile_studio.control.registry import load_model
 
+    workers, threads = _parallelism(args)
     if args.out.exists() and any(args.out.iterdir()):
         raise ConfigError(f"{args.out} already holds files; choose a new --out")
-    set_threads(args.threads)
+    set_threads(threads)
     base = _config(args)
-    table = run_ablation(tasks, base, args.out, load=load_model,
+    table = run_ablation(tasks, base, args.out, load=load_model, workers=workers,
                          progress=lambda task, name: print(f"{task}: {name} done", flush=True))
     print(ablation_markdown(table, base.controllers))
     print(f"wrote {args.out}")
