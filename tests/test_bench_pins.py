@@ -1,10 +1,11 @@
 """The benchmark's outcomes pinned: a 2-episode centroid bench per task on the bench level.
 
-The numbers were recorded by the code before issue 15's refactor (one controller registry,
-one task registry, the runner's cancel, the shared contact protocol; `tactile-studio bench
---task all --episodes 2 --seed 0`), so a change that moves any of them changed behaviour.
-The MPC rows of the same run were compared by hand before and after (the note of issue 15):
-they need the bundled models and ~2 minutes, too slow for this suite.
+The numbers were recorded after issue 16 made a run's first press go as deep as data
+collection's (0.3-1.0 mm past contact; before, the run's 0.5 mm action bound clipped it), with
+`run_task(BenchConfig(task=T, level="bench", episodes=2, seed=0, controllers=("centroid",)))`
+(the same with `workers=2`), so a change that moves any of them changed behaviour. Before
+that change the same code had reproduced, unchanged, the numbers recorded before issue 15's
+refactor. The MPC rows need the bundled models and ~2 minutes, too slow for this suite.
 """
 
 import pytest
@@ -12,12 +13,12 @@ import pytest
 from tactile_studio.bench.table1 import BenchConfig, run_task
 
 PINNED = {  # task: [(final centroid L2 mm, final image MSE, die success, final die face)] for episodes 0, 1
-    "ball": [(0.07296853674036534, 6.52460058097313e-05, None, None),
-             (0.044597185936959695, 0.00014120003257294203, None, None)],
-    "stick": [(0.7866481163961337, 0.001679824333055662, None, None),
-              (2.125941862841969, 0.0011181730317399291, None, None)],
-    "die": [(1.1459405163178855, 0.0013201569775513691, False, 20),
-            (0.19648129303649015, 0.0017646174414755011, False, 20)],
+    "ball": [(0.12005391002981675, 0.0001057736207227989, None, None),
+             (0.038377794507241075, 7.478593970267845e-05, None, None)],
+    "stick": [(0.7910732330636849, 0.0017984402366611131, None, None),
+              (0.9754552337216817, 0.001492242900700585, None, None)],
+    "die": [(1.2173129609697222, 0.00196451551753599, False, 20),
+            (0.6481174472215094, 0.002099581424345337, False, 20)],
 }
 
 

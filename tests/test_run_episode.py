@@ -102,3 +102,22 @@ def test_goal_files(tmp_path):
         goal_from_file(tmp_path / "text.png", native)
     with pytest.raises(RecordingError, match="no such"):
         goal_from_file(tmp_path / "missing.png", native)
+
+
+@pytest.mark.parametrize("depth", [0.4, 0.9])
+def test_a_run_presses_as_deep_as_data_collection_does(depth):
+    """A run's first press goes the drawn depth past first contact, as collection's does, also beyond
+    the 0.5 mm bound of one z action (the models learned from presses of 0.3-1.0 mm)."""
+    from tactile_studio.control.episode import RigSession
+    from tactile_studio.rig.contact import press_to_contact
+
+    cfg = RunConfig(press_depth_mm=(depth, depth), start_jitter_mm=0.0)
+    with open_rig("sim:ball:ideal", seed=0) as rig:
+        session = RigSession(rig, cfg)
+        session.start(np.random.default_rng(0))
+        pressed_z = rig.stage.position_mm[2]
+        session.lift()
+        rig.reset(np.random.default_rng(0))
+        rig.stage.move_to(*rig.start_mm)
+        contact_z = press_to_contact(rig.stage, session.in_contact, cfg)
+    assert pressed_z == pytest.approx(contact_z - depth, abs=0.02)

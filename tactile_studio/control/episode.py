@@ -133,10 +133,13 @@ class RigSession:
         cfg, limits = self.cfg, self.stage.limits
         z_contact = press_to_contact(self.stage, self.in_contact, cfg)
         self.band = DepthBand(z_contact, cfg, limits.z_mm, guard=self.stage)
+        # As data collection presses (data/collect.py), not through move()'s per-step action
+        # bound: a press of up to 1 mm clipped to the 0.5 mm z bound started every run shallower
+        # than the data the models learned from.
         target = np.asarray(self.stage.position_mm, dtype=float).copy()
-        target[2] = np.clip(z_contact - rng.uniform(*cfg.press_depth_mm), self.band.lo, self.band.hi)
+        target[2] = self.band.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
+        self.stage.move_to_holding_depth(*limits.clip(target))
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
-        self.move(target - self.commanded)
 
     def move(self, action_mm) -> np.ndarray:
         """Clip ``action_mm`` to the bounds, the box and the depth band, move; returns the executed action."""
