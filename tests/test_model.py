@@ -1,5 +1,6 @@
 """The predictor and its training: shapes, learning, checkpoints, errors, DDP."""
 
+import math
 import os
 import subprocess
 import sys
@@ -21,7 +22,7 @@ def ball_data(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("name", ["tiny", "fast", "paper"])
+@pytest.mark.parametrize("name", ["tiny", "fast", "sharp", "paper"])
 def test_every_config_builds_and_predicts_batched(name):
     model = TactilePredictor(config_for(name, context=2)).eval()
     context = torch.rand(3, 2, 3, 48, 64)
@@ -43,6 +44,35 @@ def test_one_context_encoding_serves_many_samples_and_matches_the_batched_call()
         batched = model.predict(context.expand(5, -1, -1, -1, -1), torch.cat([past.expand(5, -1, -1), future], dim=1))
     assert shared.shape == (5, 6, 3, 24, 32)
     assert torch.allclose(shared, batched, atol=1e-5)
+
+
+def _laplacian_energy(frames: torch.Tensor) -> torch.Tensor:
+    """(T, 3, h, w) -> (T,) mean squared Laplacian: the image's fine detail."""
+    kernel = torch.tensor([[0.0, 1.0, 0.0], [1.0, -4.0, 1.0], [0.0, 1.0, 0.0]]).expand(3, 1, 3, 3)
+    return (torch.nn.functional.conv2d(frames, kernel, groups=3)[..., 2:-2, 2:-2] ** 2).mean(dim=(1, 2, 3))
+
+
+@pytest.mark.parametrize("name, kept", [("fast", False), ("sharp", True)])
+def test_the_sharp_config_keeps_the_last_real_frames_detail_over_the_horizon(name, kept):
+    """Every step moves the image by a constant 0.5 px flow (the fields' biases): the fast config
+    re-samples its own previous prediction each step, which blurs it step by step; the sharp
+    config samples the last real frame once per step, so step 15 is as sharp as step 1."""
+    torch.manual_seed(0)
+    model = TactilePredictor(config_for(name, context=2)).eval()
+    core = model.core
+    gh, gw = model.config.flow_grid
+    bound = model.config.max_cumulative_flow_px if model.config.sharp_warp else model.config.max_flow_px
+    with torch.no_grad():
+        core.fields.weight.zero_()
+        bias = core.fields.bias.view(5, gh * gw)
+        bias[0] = bound * math.atanh(0.5 / bound)  # 0.5 px in x
+        bias[1] = 0.0
+        bias[2], bias[3], bias[4] = 20.0, -20.0, -20.0  # the moved frame only
+        context = torch.rand(1, 2, 3, 48, 64)  # pixel noise: all fine detail
+        out = model.predict(context, torch.zeros(1, 1 + 15, 3))[0]
+    energy = _laplacian_energy(out)
+    assert (energy[-1] / energy[0] > 0.9) == kept
+    assert (energy[-1] / energy[0] < 0.5) == (not kept)  # fast: 0.33 here
 
 
 def test_wrong_number_of_context_frames_is_refused():

@@ -10,7 +10,9 @@ Two cores, chosen by :class:`PredictorConfig` (a variant is a config entry):
   encoded once into a vector state; the future is a GRU over the actions, and each state
   is decoded by linear layers into a flow field and masks (at 6x8, upsampled) and a
   generated image at 24x32; the frame is the previous one warped by the flow, composited
-  with the first frame and the generated image. Planning shares the one context encoding
+  with the last real frame and the generated image. Config ``sharp`` instead warps the last
+  real frame by a cumulative flow at every step (one resampling instead of one per step, so
+  the imprint's detail survives the horizon; nothing is fed back). Planning shares the one context encoding
   across all samples and decodes all time steps of all samples in one batch.
 
 Both predict images at ``model_size``; the planner's cost is computed there. Images are
@@ -44,6 +46,12 @@ class PredictorConfig:
     action_embed: int = 64  # latent core
     flow_grid: tuple[int, int] = (6, 8)  # latent core: resolution of the flow and mask fields
     max_flow_px: float = 6.0  # latent core: per-step motion bound, model pixels
+    # Latent core: each predicted frame is the last *real* frame warped by a predicted
+    # cumulative flow (one resampling), not the previous prediction warped again (one
+    # resampling per step, which alone blurs the die's numeral away within a few steps:
+    # benchmarks/die_model_study.py). No frame is fed back, so all steps decode at once.
+    sharp_warp: bool = False
+    max_cumulative_flow_px: float = 12.0  # latent core with sharp_warp: total motion bound, model pixels
     kernel: int = 5  # convlstm core: conv-LSTM kernel
     cdna_kernels: int = 4  # convlstm core
     cdna_size: int = 5
@@ -73,6 +81,8 @@ CONFIGS = {
     "paper": PredictorConfig(name="paper", core="convlstm", model_size=(48, 64), channels=(32, 64, 128), kernel=5),
     # For tests: the fast design at a size that trains in seconds.
     "tiny": PredictorConfig(name="tiny", channels=(4, 8, 8), hidden=32, action_embed=8),
+    # fast, warping the last real frame by a cumulative flow (issue 16: the die's predictions blur).
+    "sharp": PredictorConfig(name="sharp", sharp_warp=True),
 }
 
 
@@ -144,15 +154,20 @@ class _LatentCore(nn.Module):
         mh, mw = cfg.model_size
         fields = self.fields(hs).view(t * b * 5, -1) @ self.upsample  # bilinear 6x8 -> h x w as one GEMM
         fields = fields.view(t, b, 5, mh, mw)
-        masks = torch.softmax(fields[:, :, 2:], dim=2)  # (T, B, 3, h, w): moved previous, first, generated
+        masks = torch.softmax(fields[:, :, 2:], dim=2)  # (T, B, 3, h, w): moved, last real, generated
         gen = torch.sigmoid(self.generated(hs)).view(t, b, 3, mh, mw)
-        # The first-frame and generated terms of the composite do not depend on the previous
+        # The last-real-frame and generated terms of the composite do not depend on the previous
         # frame: blend them for all steps at once; only the warp stays in the loop.
         still = masks[:, :, 1:2] * last + masks[:, :, 2:3] * gen  # (T, B, 3, h, w)
         moved_weight = masks[:, :, 0:1].contiguous()
-        flow = cfg.max_flow_px * torch.tanh(fields[:, :, :2] / cfg.max_flow_px)  # (T, B, 2, h, w) px
+        bound = cfg.max_cumulative_flow_px if cfg.sharp_warp else cfg.max_flow_px
+        flow = bound * torch.tanh(fields[:, :, :2] / bound)  # (T, B, 2, h, w) px
         scale = torch.tensor([2.0 / mw, 2.0 / mh], device=actions.device, dtype=actions.dtype)
         grids = (flow.permute(0, 1, 3, 4, 2) * scale + base_grid(mh, mw, actions.device, actions.dtype))
+        if cfg.sharp_warp:  # the last real frame moved by the motion since it, every step at once
+            moved = F.grid_sample(last[None].expand(t, -1, -1, -1, -1).flatten(0, 1), grids.flatten(0, 1),
+                                  mode="bilinear", padding_mode="border", align_corners=False)
+            return torch.addcmul(still, moved_weight, moved.view(t, b, 3, mh, mw)).transpose(0, 1)
         prev, out = last, []
         for k in range(t):
             if teacher is not None and k > 0 and teacher_prob > 0:
