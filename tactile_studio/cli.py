@@ -14,7 +14,7 @@ import sys
 from tactile_studio import __version__
 from tactile_studio.errors import TactileStudioError
 
-COMMANDS = ("studio", "snapshot", "goals", "bench_rig", "stage", "collect", "train", "export_model", "mpc", "bench", "bench_model")
+COMMANDS = ("studio", "snapshot", "goals", "bench_rig", "stage", "collect", "train", "export_model", "mpc", "bench", "bench_model", "reproduce")
 STUDIO_PREFIX = "studio_"  # the top-level studio options, kept apart from the commands' own --rig
 
 
