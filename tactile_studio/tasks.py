@@ -29,6 +29,15 @@ class CentroidTuning:
 
 
 @dataclass(frozen=True)
+class TrainRecipe:
+    """How the task's bundled bench-level model was trained (``tactile-studio train`` options)."""
+
+    config: str  # predictor config: fast | sharp (model/predictor.py)
+    steps: int
+    lr_decay_steps: int  # the last this-many steps anneal the lr
+
+
+@dataclass(frozen=True)
 class ViewLook:
     """How the studio's 3D view draws the object (sizes in mm, colours RGB 0-255)."""
 
@@ -54,6 +63,7 @@ class TaskSpec:
         goal_repositions: per level, how many lift-reposition-press cycles a benchmark goal may
             take (the stick on the bench: a deflection in a new direction needs a lift).
         view: the 3D view's look.
+        recipe: how its bundled bench-level model was trained (``tactile-studio reproduce`` trains so).
     """
 
     name: str
@@ -67,6 +77,7 @@ class TaskSpec:
     centroid: dict[str, CentroidTuning]
     view: ViewLook
     goal_repositions: dict[str, tuple[int, int]] = field(default_factory=dict)
+    recipe: TrainRecipe = TrainRecipe("fast", 4000, 1500)
 
     def tuning(self, level: str) -> CentroidTuning:
         """The centroid baseline's settings on ``level``."""
@@ -86,7 +97,7 @@ TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (
         name="ball", label="ball: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 2.10, "centroid": 2.97},
         centroid={"ideal": CentroidTuning(-1, 0.5, -1.0), "bench": CentroidTuning(-1, 0.5, -1.0)},
-        view=ViewLook("ball", (200, 205, 215))),
+        view=ViewLook("ball", (200, 205, 215)), recipe=TrainRecipe("sharp", 2500, 1000)),
     TaskSpec(
         name="stick", label="analog stick: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 5.31, "centroid": 8.86},
@@ -96,7 +107,7 @@ TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (
         name="die", label="die: success", episode_actions=18, context=3, sequence=18, horizon=18,
         metric="face", paper={"mpc": 0.866, "centroid": 0.466},
         centroid={"ideal": CentroidTuning(-1, 0.5, -0.25), "bench": CentroidTuning(-1, 2.0, -0.25)},
-        view=ViewLook("die", (235, 235, 225))),
+        view=ViewLook("die", (235, 235, 225)), recipe=TrainRecipe("fast", 2500, 1000)),
 )}
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
 

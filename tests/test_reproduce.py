@@ -120,8 +120,12 @@ def test_options_are_checked_before_anything_is_written(tmp_path):
 def test_plan_differences_put_the_options_first():
     a, b = Plan(fraction=0.1).to_json(), Plan(fraction=0.2).to_json()
     assert plan_differences(a, b) == ["its --fraction is 0.1 but this run asks for 0.2"]
-    a["train_steps"] = 999  # a changed default is named when the options agree
-    assert plan_differences(a, Plan(fraction=0.1).to_json()) == ["its train_steps is 999 but this run asks for 400"]
+    a["training"]["ball"]["steps"] = 999  # a changed default (a task's recipe) is named when the options agree
+    (difference,) = plan_differences(a, Plan(fraction=0.1).to_json())
+    assert difference.startswith("its training is ") and '"steps": 999' in difference
+    assert Plan(fraction=0.1).training("ball") == {"config": "sharp", "steps": 250, "lr_decay_steps": 100}
+    assert Plan(fraction=0.1, train_config="tiny").training("stick") == {"config": "tiny", "steps": 400,
+                                                                          "lr_decay_steps": 150}
     with pytest.raises(ConfigError, match="--seed"):
         Plan(seed=-1)
 

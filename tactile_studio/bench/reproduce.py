@@ -44,8 +44,7 @@ from tactile_studio.tasks import task_spec
 # 3000 analog stick and 4500 die episodes of random exploration (the README's "Bundled models").
 PAPER_EPISODES: dict[str, int] = {"ball": 7400, "stick": 3000, "die": 4500}
 TASKS: tuple[str, ...] = tuple(PAPER_EPISODES)
-TRAIN_STEPS, LR_DECAY_STEPS = 4000, 1500  # the bundled models' recipe (README, "Bundled models"): fast
-TRAIN_CONFIGS = ("fast", "tiny")  # tiny: for tests
+TRAIN_CONFIGS = ("fast", "sharp", "tiny")  # --train-config overrides the tasks' recipes (tiny: for tests)
 MIN_TRAIN_STEPS = 20  # a scaled-down run still validates, checkpoints and evaluates its model
 BENCH_EPISODES = 30  # the paper: 30 trials per task
 STATE_FILE = "reproduce.json"
@@ -68,7 +67,7 @@ class Plan:
     tasks: tuple[str, ...] = TASKS
     level: str = DEFAULT_LEVEL
     fraction: float = 1.0  # scales the episode counts and the training steps
-    train_config: str = "fast"
+    train_config: str | None = None  # None: each task's recipe (tasks.py: the bundled models')
     bench_episodes: int = BENCH_EPISODES
     bench_steps: int = RunConfig().steps  # control steps per bench episode (the authors' 20)
     controllers: tuple[str, ...] = CONTROLLERS
@@ -83,7 +82,7 @@ class Plan:
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not math.isfinite(f) or not 0 < f <= 1:
             raise ConfigError(f"--fraction must be a number in (0, 1] (1: the paper's scale, 0.1: a quick "
                               f"end-to-end check), got {f!r}")
-        if self.train_config not in TRAIN_CONFIGS:
+        if self.train_config is not None and self.train_config not in TRAIN_CONFIGS:
             raise ConfigError(f"--train-config must be one of {', '.join(TRAIN_CONFIGS)}, got {self.train_config!r}")
         _check_int(self.bench_episodes, "--bench-episodes")
         _check_int(self.bench_steps, "--bench-steps")
@@ -97,18 +96,18 @@ class Plan:
         """Episodes to collect for ``task``: the paper's count scaled by ``fraction`` (at least 1)."""
         return max(1, round(PAPER_EPISODES[task] * self.fraction))
 
-    @property
-    def train_steps(self) -> int:
-        return max(MIN_TRAIN_STEPS, round(TRAIN_STEPS * self.fraction))
-
-    @property
-    def lr_decay_steps(self) -> int:
-        return min(self.train_steps, round(LR_DECAY_STEPS * self.fraction))
+    def training(self, task: str) -> dict:
+        """``task``'s training: its recipe (the bundled model's, tasks.py), the config overridden by
+        ``train_config``, the steps scaled by ``fraction``."""
+        recipe = task_spec(task).recipe
+        steps = max(MIN_TRAIN_STEPS, round(recipe.steps * self.fraction))
+        return {"config": self.train_config or recipe.config, "steps": steps,
+                "lr_decay_steps": min(steps, round(recipe.lr_decay_steps * self.fraction))}
 
     def to_json(self) -> dict:
         """The plan with its derived numbers, as stored (plain JSON: lists, not tuples)."""
         return json.loads(json.dumps({**asdict(self), "collect_episodes": {t: self.episodes(t) for t in self.tasks},
-                                      "train_steps": self.train_steps, "lr_decay_steps": self.lr_decay_steps}))
+                                      "training": {t: self.training(t) for t in self.tasks}}))
 
     def stages(self) -> list[tuple[str, str | None]]:
         """(stage, task) in the order they run: per task collect, train, bench; then the report."""
@@ -268,7 +267,7 @@ class _Pipeline:
         """The stage's units of work: episodes, optimizer steps, controller runs, files."""
         if stage == "collect":
             return self.plan.episodes(task), "ep"
-        return {"train": (self.plan.train_steps, "step"), "report": (1, "file"),
+        return {"train": (self.plan.training(task)["steps"] if task else 0, "step"), "report": (1, "file"),
                 "bench": (self.plan.bench_episodes * len(self.plan.controllers), "run")}[stage]
 
     def _stop_if_cancelled(self) -> None:
@@ -292,8 +291,7 @@ class _Pipeline:
         from tactile_studio.model.evaluate import write_report as write_eval
         from tactile_studio.model.train import TrainConfig, train
 
-        cfg = TrainConfig(config=self.plan.train_config, steps=self.plan.train_steps,
-                          lr_decay_steps=self.plan.lr_decay_steps, seed=self.plan.seed)
+        cfg = TrainConfig(**self.plan.training(task), seed=self.plan.seed)
         data, model_dir = self.out / task / "data", self.out / task / "model"
         resume = (model_dir / "model.pt").is_file()  # a killed run's last checkpoint
         final = train(data, model_dir, cfg, resume=resume, cancel=self.cancel,
@@ -366,7 +364,8 @@ def write_report(out: Path, plan: Plan, state: dict) -> None:
     md = [f"# Manipulation by Feel, reproduced on the simulated rig ({plan.level} level)", "",
           f"Plan: {plan.fraction:g} of the paper's scale: episodes "
           + ", ".join(f"{t} {n}" for t, n in p["collect_episodes"].items())
-          + f"; training `{plan.train_config}`, {p['train_steps']} steps (the last {p['lr_decay_steps']} annealed); "
+          + "; training " + ", ".join(f"{t} `{r['config']}` {r['steps']} steps (the last {r['lr_decay_steps']} annealed)"
+                                     for t, r in p["training"].items()) + "; "
           f"bench {plan.bench_episodes} episode{'s' if plan.bench_episodes != 1 else ''} x {p['bench_steps']} steps per task ({', '.join(plan.controllers)}); "
           f"seed {plan.seed}.", "", "## Table 1", "", table1.table_markdown(results),
           f"The paper (real bench): {paper}.", "", "## Figures and models", "",

@@ -20,8 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce",
         help="the paper's whole experiment from nothing: collect, train and bench each task, then a report",
-        description="Per task: collect the paper's number of random-exploration episodes, train the fast predictor "
-        "with the bundled models' recipe (4000 steps, the last 1500 annealed), run the Table 1 benchmark; then write "
+        description="Per task: collect the paper's number of random-exploration episodes, train the predictor "
+        "with the task's bundled model's recipe (tasks.py: ball sharp 2500 steps, stick fast 4000, die fast 2500), "
+        "run the Table 1 benchmark; then write "
         "OUT/report.md and OUT/report.json (Table 1, figures, wall time per stage, versions). Killed or stopped "
         "(Ctrl-C), the same command resumes it: finished stages are skipped, the unfinished one continues.",
     )
@@ -32,8 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fraction", type=float, default=1.0,
                    help="scale the episode counts and the training steps (0 < F <= 1; default 1, the paper's; "
                    "0.1 for a quick end-to-end check)")
-    p.add_argument("--train-config", choices=("fast", "tiny"), default="fast",
-                   help="the predictor: fast (default; the bundled models') or tiny (for tests)")
+    p.add_argument("--train-config", choices=("fast", "sharp", "tiny"), default=None,
+                   help="the predictor config for every task (default: each task's bundled model's: ball sharp, "
+                        "stick and die fast; tiny: for tests)")
     p.add_argument("--bench-episodes", type=int, default=None, help="bench trials per task (default 30, as the paper)")
     p.add_argument("--bench-steps", type=int, default=None, help="control steps per bench trial (default 20)")
     p.add_argument("--controllers", default=None,
@@ -65,7 +67,7 @@ def _command_line(args: argparse.Namespace, plan, workers: int, threads: int) ->
     if typed[:1] == ["reproduce"]:
         return shlex.join(["tactile-studio", *typed])
     return shlex.join(["tactile-studio", "reproduce", "--task", args.task, "--out", str(args.out),
-                       "--level", plan.level, "--fraction", f"{plan.fraction:g}", "--train-config", plan.train_config,
+                       "--level", plan.level, "--fraction", f"{plan.fraction:g}", *(["--train-config", plan.train_config] if plan.train_config else []),
                        "--bench-episodes", str(plan.bench_episodes), "--bench-steps", str(plan.bench_steps), "--controllers", ",".join(plan.controllers),
                        "--workers", str(workers), "--threads", str(threads), "--seed", str(plan.seed)])
 
