@@ -247,3 +247,22 @@ def test_bench_workers_are_checked():
 
     with pytest.raises(ConfigError, match="workers must be a positive integer"):
         run_trials(BenchConfig(episodes=1, controllers=("centroid",)), None, None, workers=0)
+
+
+def test_bench_model_times_both_planners_with_each_bundled_model(capsys, monkeypatch):
+    import torch
+
+    from tactile_studio.bench import model_speed
+
+    monkeypatch.setattr("tactile_studio.tasks.TASK_NAMES", ("stick",))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # two intra-op threads on a busy 2-core machine are many times slower
+        rows = model_speed.compare_planners("die", replans=1)
+        assert main(["bench-model", "--planners", "--replans", "1", "--threads", "1"]) == 0
+    finally:
+        torch.set_num_threads(before)
+    assert [r.controller for r in rows] == ["mpc", "mpc_plus"] and all(r.median_s > 0 and r.replans == 1 for r in rows)
+    out = capsys.readouterr().out
+    assert "stick  mpc_plus" in out and "stick: mpc_plus / mpc median replan time" in out
+    assert main(["bench-model", "--planners", "--replans", "0"]) == 2

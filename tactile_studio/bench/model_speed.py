@@ -1,9 +1,10 @@
-"""Replan time of the predictors at the paper's CEM budget, side by side in one run.
+"""Replan time of the predictors and of the planners at the paper's CEM budget, side by side in one run.
 
 A replan is what tactile MPC does every control step: encode the context, then CEM with
 3 iterations x 100 samples over a 15-step horizon (5 actions x 3 repeats), each sample's
 frames predicted and scored by pixel MSE to the goal. Both models run in the same process,
-alternately, so the ratio is fair on a noisy machine.
+alternately, so the ratio is fair on a noisy machine. :func:`compare_planners` times the
+``mpc`` and ``mpc_plus`` controllers with a task's bundled model the same way.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ import torch
 
 from tactile_studio.control import Observation
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
-from tactile_studio.model.checkpoint import count_parameters
+from tactile_studio.control.registry import load_model, mpc_config
+from tactile_studio.model.checkpoint import bundled_name, count_parameters
 from tactile_studio.model.predictor import TactilePredictor, config_for
 from tactile_studio.rig import open_rig
 
@@ -74,6 +76,37 @@ def compare_replan_times(configs: dict[str, int], *, task: str = "ball", samples
                                             iterations=iterations, horizon=horizon, seed=seed + round_)
     return [ReplanTiming(name, count_parameters(models[name]), len(t), float(np.median(t)),
                          float(np.percentile(t, 90))) for name, t in times.items()]
+
+
+@dataclass(frozen=True)
+class PlannerTiming:
+    task: str
+    controller: str
+    replans: int
+    median_s: float
+    p90_s: float
+
+
+def compare_planners(task: str, *, replans: int, level: str = "bench", seed: int = 0) -> list[PlannerTiming]:
+    """Replan seconds of ``mpc`` and ``mpc_plus`` with ``task``'s bundled model for ``level``, at
+    their configs as the benchmark runs them (the paper's CEM; MPC+ adds its refinement and offset
+    correction), one replan of each in turn from the same real frames."""
+    import dataclasses
+
+    model = load_model(bundled_name(task, level), task)
+    frames = _frames(task, seed)
+    names = ("mpc", "mpc_plus")
+    planners = {n: TactileMPC(model, dataclasses.replace(mpc_config(n), zero_first_action=False),
+                              rng=np.random.default_rng(seed), task=task) for n in names}
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for mpc in planners.values():
+        mpc.reset(frames[-1])
+        mpc.act(Observation(frame=frames[0], executed_mm=np.zeros(3), step=0))  # warm-up: first calls allocate
+    for i in range(replans):
+        for n, mpc in planners.items():
+            step = mpc.act(Observation(frame=frames[i % (len(frames) - 1)], executed_mm=np.zeros(3), step=i + 1))
+            times[n].append(step.replan_s)
+    return [PlannerTiming(task, n, len(t), float(np.median(t)), float(np.percentile(t, 90))) for n, t in times.items()]
 
 
 def wall_clock(fn, *args, **kwargs):
