@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +32,11 @@ from tactile_studio.control.registry import MPC_CONTROLLERS, PLANNERS, build_con
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig, sim_spec
 from tactile_studio.rig.sim.bench import BenchEffects
+
+
+def default_workers() -> int:
+    """One benchmark worker per core (``bench --workers``, ``reproduce --workers``)."""
+    return max(1, os.cpu_count() or 1)
 
 
 @dataclass

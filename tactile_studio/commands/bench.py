@@ -46,8 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
     p.add_argument("--workers", type=int, default=None,
-                   help="processes running episodes in parallel, with the same results (default: one per core, "
-                        f"here {default_workers()})")
+                   help="processes running episodes in parallel, with the same results (default: one per core)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads per worker (default: 1 on a machine with <= 2 cores, else half "
                         "the cores each worker has)")
@@ -62,13 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def default_workers() -> int:
-    """One benchmark worker per core."""
-    return max(1, os.cpu_count() or 1)
-
-
 def _parallelism(args: argparse.Namespace) -> tuple[int, int]:
     """(workers, torch threads per worker) from --workers and --threads, checked."""
+    from tactile_studio.bench.trials import default_workers
     from tactile_studio.control.mpc import default_threads
 
     workers = default_workers() if args.workers is None else args.workers

@@ -4,7 +4,6 @@ resumable command; the pipeline is :mod:`tactile_studio.bench.reproduce`, this m
 from __future__ import annotations
 
 import argparse
-import os
 import shlex
 import sys
 import threading
@@ -41,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controllers", default=None,
                    help="comma-separated controllers to bench (default mpc,mpc_plus,centroid,centroid_p)")
     p.add_argument("--workers", type=int, default=None,
-                   help="processes collecting episodes and running bench trials (default min(2, cores))")
+                   help="processes collecting episodes and running bench trials (default: one per core, as bench)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads for training and planning (default: 1 on <= 2 cores, else half the cores)")
     p.add_argument("--seed", type=int, default=0, help="seeds collection, training and the bench (default 0)")
@@ -144,10 +143,11 @@ class _Display:
 
 def run(args: argparse.Namespace) -> int:
     from tactile_studio.bench.reproduce import Settings, run_reproduce
+    from tactile_studio.bench.trials import default_workers
     from tactile_studio.control.mpc import default_threads
 
     plan = _plan(args)
-    workers = min(2, os.cpu_count() or 1) if args.workers is None else args.workers
+    workers = default_workers() if args.workers is None else args.workers
     threads = default_threads() if args.threads is None else args.threads
     settings = Settings(workers=workers, threads=threads, command=_command_line(args, plan, workers, threads))
     cancel, display = threading.Event(), _Display()
