@@ -10,7 +10,7 @@ alternately, so the ratio is fair on a noisy machine. :func:`compare_planners` t
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -91,12 +91,10 @@ def compare_planners(task: str, *, replans: int, level: str = "bench", seed: int
     """Replan seconds of ``mpc`` and ``mpc_plus`` with ``task``'s bundled model for ``level``, at
     their configs as the benchmark runs them (the paper's CEM; MPC+ adds its refinement and offset
     correction), one replan of each in turn from the same real frames."""
-    import dataclasses
-
     model = load_model(bundled_name(task, level), task)
     frames = _frames(task, seed)
     names = ("mpc", "mpc_plus")
-    planners = {n: TactileMPC(model, dataclasses.replace(mpc_config(n), zero_first_action=False),
+    planners = {n: TactileMPC(model, replace(mpc_config(n), zero_first_action=False),
                               rng=np.random.default_rng(seed), task=task) for n in names}
     times: dict[str, list[float]] = {n: [] for n in names}
     for mpc in planners.values():

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from tactile_studio import __version__
 from tactile_studio.bench import table1
+from tactile_studio.bench.trials import threads_per_worker
 from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.registry import ALL_CONTROLLERS, CONTROLLERS, load_model, planning_threads
 from tactile_studio.errors import ConfigError, RecordingError
@@ -120,6 +121,7 @@ class Settings:
 
     workers: int = 1  # processes that collect episodes, and that run bench episodes in parallel
     threads: int | None = None  # torch threads for training and planning; None: control.mpc.default_threads()
+    # (and in the bench, bench.trials.threads_per_worker)
     command: str = ""  # the command line, for the report
 
     def __post_init__(self) -> None:
@@ -267,8 +269,11 @@ class _Pipeline:
         """The stage's units of work: episodes, optimizer steps, controller runs, files."""
         if stage == "collect":
             return self.plan.episodes(task), "ep"
-        return {"train": (self.plan.training(task)["steps"] if task else 0, "step"), "report": (1, "file"),
-                "bench": (self.plan.bench_episodes * len(self.plan.controllers), "run")}[stage]
+        if stage == "train":
+            return self.plan.training(task)["steps"], "step"
+        if stage == "bench":
+            return self.plan.bench_episodes * len(self.plan.controllers), "run"
+        return 1, "file"
 
     def _stop_if_cancelled(self) -> None:
         if self.cancel.is_set():
@@ -319,8 +324,10 @@ class _Pipeline:
             tick(runs, controller=controller, episode=episode, l2_mm=entry.get("l2_mm"), success=entry.get("success"))
             self._stop_if_cancelled()  # run_bench takes no cancel event: stop after the run that just ended
 
-        results = table1.run_bench([task], cfg, folder, load=load_model, model=str(self.out / task / "model" / "model.pt"),
-                                   progress=on_run, workers=self.settings.workers)
+        with planning_threads(self.settings.threads or threads_per_worker(self.settings.workers)):
+            results = table1.run_bench([task], cfg, folder, load=load_model,
+                                       model=str(self.out / task / "model" / "model.pt"), progress=on_run,
+                                       workers=self.settings.workers)
         return {name: {"median_l2_mm": c["median_l2_mm"], "success_rate": c["success_rate"]}
                 for name, c in results[0]["controllers"].items()}
 

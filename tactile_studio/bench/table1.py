@@ -42,12 +42,7 @@ from tactile_studio.control import MPC_PLUS
 from tactile_studio.control.centroid import CentroidConfig
 from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.mpc import MPCConfig
-from tactile_studio.control.registry import (
-    ALL_CONTROLLERS,
-    CONTROLLERS,
-    MPC_CONTROLLERS,
-    PLANNERS,
-)
+from tactile_studio.control.registry import ALL_CONTROLLERS, CONTROLLERS, MPC_CONTROLLERS, PLANNERS
 from tactile_studio.control.registry import centroid_config as registry_centroid_config
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes

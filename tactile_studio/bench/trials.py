@@ -27,6 +27,7 @@ import torch
 
 from tactile_studio.bench.goals import make_goal
 from tactile_studio.control.episode import run_episode
+from tactile_studio.control.mpc import default_threads
 from tactile_studio.control.records import write_run
 from tactile_studio.control.registry import MPC_CONTROLLERS, PLANNERS, build_controller, mpc_config
 from tactile_studio.errors import ConfigError
@@ -37,6 +38,12 @@ from tactile_studio.rig.sim.bench import BenchEffects
 def default_workers() -> int:
     """One benchmark worker per core (``bench --workers``, ``reproduce --workers``)."""
     return max(1, os.cpu_count() or 1)
+
+
+def threads_per_worker(workers: int) -> int:
+    """Torch threads for each of ``workers`` benchmark workers: the default for its share of the
+    cores (:func:`~tactile_studio.control.mpc.default_threads`), so the workers do not oversubscribe."""
+    return default_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
 @dataclass

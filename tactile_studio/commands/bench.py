@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
@@ -63,16 +62,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _parallelism(args: argparse.Namespace) -> tuple[int, int]:
     """(workers, torch threads per worker) from --workers and --threads, checked."""
-    from tactile_studio.bench.trials import default_workers
-    from tactile_studio.control.mpc import default_threads
+    from tactile_studio.bench.trials import default_workers, threads_per_worker
 
     workers = default_workers() if args.workers is None else args.workers
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
     if args.threads is not None and args.threads < 1:
         raise ConfigError(f"--threads must be at least 1, got {args.threads}")
-    cores = max(1, (os.cpu_count() or 1) // workers)
-    return workers, args.threads if args.threads is not None else default_threads(cores)
+    return workers, args.threads if args.threads is not None else threads_per_worker(workers)
 
 
 def _config(args: argparse.Namespace):

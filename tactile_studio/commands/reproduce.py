@@ -32,9 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fraction", type=float, default=1.0,
                    help="scale the episode counts and the training steps (0 < F <= 1; default 1, the paper's; "
                    "0.1 for a quick end-to-end check)")
-    p.add_argument("--train-config", choices=("fast", "sharp", "tiny"), default=None,
-                   help="the predictor config for every task (default: each task's bundled model's: ball sharp, "
-                        "stick and die fast; tiny: for tests)")
+    p.add_argument("--train-config", default=None,
+                   help="the predictor config for every task: fast, sharp or tiny (default: each task's bundled "
+                        "model's: ball sharp, stick and die fast; tiny: for tests)")
     p.add_argument("--bench-episodes", type=int, default=None, help="bench trials per task (default 30, as the paper)")
     p.add_argument("--bench-steps", type=int, default=None, help="control steps per bench trial (default 20)")
     p.add_argument("--controllers", default=None,
@@ -42,7 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="processes collecting episodes and running bench trials (default: one per core, as bench)")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch threads for training and planning (default: 1 on <= 2 cores, else half the cores)")
+                   help="torch threads for training and planning (default: 1 on <= 2 cores, else half the cores; "
+                        "in the bench, the same for each worker's share of the cores)")
     p.add_argument("--seed", type=int, default=0, help="seeds collection, training and the bench (default 0)")
     p.set_defaults(func=run)
 
@@ -60,7 +61,7 @@ def _plan(args: argparse.Namespace):
                 controllers=controllers, seed=args.seed)
 
 
-def _command_line(args: argparse.Namespace, plan, workers: int, threads: int) -> str:
+def _command_line(args: argparse.Namespace, plan, workers: int, threads: int | None) -> str:
     """As typed (when this process was started as the command), else with every option explicit."""
     typed = sys.argv[1:]
     if typed[:1] == ["reproduce"]:
@@ -68,7 +69,7 @@ def _command_line(args: argparse.Namespace, plan, workers: int, threads: int) ->
     return shlex.join(["tactile-studio", "reproduce", "--task", args.task, "--out", str(args.out),
                        "--level", plan.level, "--fraction", f"{plan.fraction:g}", *(["--train-config", plan.train_config] if plan.train_config else []),
                        "--bench-episodes", str(plan.bench_episodes), "--bench-steps", str(plan.bench_steps), "--controllers", ",".join(plan.controllers),
-                       "--workers", str(workers), "--threads", str(threads), "--seed", str(plan.seed)])
+                       "--workers", str(workers), *(["--threads", str(threads)] if threads else []), "--seed", str(plan.seed)])
 
 
 def _seconds(s: float | None) -> str:
@@ -144,12 +145,10 @@ class _Display:
 def run(args: argparse.Namespace) -> int:
     from tactile_studio.bench.reproduce import Settings, run_reproduce
     from tactile_studio.bench.trials import default_workers
-    from tactile_studio.control.mpc import default_threads
 
     plan = _plan(args)
     workers = default_workers() if args.workers is None else args.workers
-    threads = default_threads() if args.threads is None else args.threads
-    settings = Settings(workers=workers, threads=threads, command=_command_line(args, plan, workers, threads))
+    settings = Settings(workers=workers, threads=args.threads, command=_command_line(args, plan, workers, args.threads))
     cancel, display = threading.Event(), _Display()
 
     def on_sigint(signum, frame) -> None:
