@@ -1,42 +1,15 @@
-"""The simulator's two levels: the ideal one is pinned bit for bit, the spec names the level,
-and recordings say which level made them."""
+"""The simulator's two levels: the spec names the level, and recordings say which level made
+them (the levels' recorded behaviour: tests/test_pins.py)."""
 
 from __future__ import annotations
 
-import hashlib
-
-import numpy as np
 import pytest
 
-from tactile_studio.data.collect import CollectConfig, collect, collect_episode, episode_rng
+from tactile_studio.data.collect import CollectConfig, collect
 from tactile_studio.data.episodes import read_meta
 from tactile_studio.errors import ConfigError, RigSpecError
 from tactile_studio.rig import open_rig, parse_sim_spec, sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
-
-# sha256 (first 32 hex digits) over every array of episodes 0 and 1 (seed 0, native frames
-# saved) as the ideal rig recorded them before the bench level existed (commit 00548fc).
-IDEAL_EPISODES = {
-    "ball": ["6296bc667f57f5514d60d3d16efd3e38", "6cd8aeb3ceb5261dd209d401a5b2e6dd"],
-    "stick": ["92ad010c7c3570fc4e3df256b155d33d", "63de93e610bd87f76e830dd42f9ec47e"],
-    "die": ["5a771b66dd18095b2205ceaaa80d45c8", "daa7501f273179a905dd24af8fc38f18"],
-}
-
-
-def digest(episode) -> str:
-    h = hashlib.sha256()
-    for key, value in sorted(episode.arrays().items()):
-        h.update(key.encode())
-        h.update(np.ascontiguousarray(value).tobytes())
-    return h.hexdigest()[:32]
-
-
-@pytest.mark.parametrize("task", sorted(IDEAL_EPISODES))
-def test_the_ideal_level_records_todays_episodes_bit_for_bit(task):
-    with open_rig(f"sim:{task}:ideal", seed=0) as rig:
-        cfg = CollectConfig(episodes=2, save_native=True)
-        got = [digest(collect_episode(rig, cfg, episode_rng(0, i))) for i in range(2)]
-    assert got == IDEAL_EPISODES[task]
 
 
 def test_specs_name_the_level_and_bad_ones_say_what_is_valid():

@@ -21,22 +21,20 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-import platform
 import shutil
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 
-from tactile_studio import __version__
 from tactile_studio.bench import table1
 from tactile_studio.bench.trials import threads_per_worker
 from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.registry import ALL_CONTROLLERS, CONTROLLERS, load_model, planning_threads
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import atomic_write_bytes, read_json_object
+from tactile_studio.provenance import cpu, describe, versions
 from tactile_studio.rig import sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 from tactile_studio.tasks import task_spec
@@ -337,12 +335,6 @@ class _Pipeline:
         return {"report": "report.md"}
 
 
-def _versions() -> dict:
-    installed = {d.metadata["Name"].lower(): d.version for d in metadata.distributions() if d.metadata["Name"]}
-    return {"tactile-studio": __version__, "python": platform.python_version(),
-            **{name: installed.get(name, "not installed") for name in ("torch", "numpy", "mujoco")}}
-
-
 def _secs(s: float | None) -> str:
     return "-" if s is None else (f"{s:.1f} s" if s < 100 else f"{s:.0f} s ({s / 60:.1f} min)")
 
@@ -359,7 +351,7 @@ def write_report(out: Path, plan: Plan, state: dict) -> None:
     walls["all"] = {s: sum(w[s] or 0.0 for w in walls.values()) for s in (*STAGE_NAMES, "total")}
     keys = ("median_l2_mm", "p90_l2_mm", "median_mse", "success_rate", "successes")
     p = state["plan"]
-    report = {"plan": p, "versions": _versions(), "runs": state.get("runs", []), "wall_s": walls,
+    report = {"plan": p, "versions": versions(), "cpu": cpu(), "runs": state.get("runs", []), "wall_s": walls,
               "table1": {r["task"]: {n: {k: c.get(k) for k in keys} for n, c in r["controllers"].items()} for r in results},
               "paper": {r["task"]: r["paper"] for r in results},
               "models": {t: {k: e.get(k) for k in ("steps", "val_loss", "ratio_last_step")} for t, e in evals.items()}}
@@ -382,7 +374,7 @@ def write_report(out: Path, plan: Plan, state: dict) -> None:
     md += ["", "## Wall time", "", "| task | collect | train | bench | total |", "|---|---|---|---|---|"]
     md += [f"| {t} | " + " | ".join(_secs(w[s]) for s in (*STAGE_NAMES, "total")) + " |" for t, w in walls.items()]
     md += ["", f"A stage resumed after a kill counts every attempt (a killed one up to {SAVE_EVERY_S:g} s short).",
-           "", "## Versions and commands", "", ", ".join(f"{k} {v}" for k, v in report["versions"].items()), ""]
+           "", "## Versions and commands", "", describe({"versions": report["versions"], "cpu": report["cpu"]}), ""]
     md += [f"- `{r['command']}` (started {r['started']}, workers {r['workers']}, torch threads "
            f"{r['threads'] or 'default'})" for r in report["runs"]]
     text, blob = "\n".join(md) + "\n", json.dumps(report, indent=2).encode()

@@ -47,6 +47,7 @@ from tactile_studio.control.registry import centroid_config as registry_centroid
 from tactile_studio.errors import ConfigError
 from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.model.checkpoint import bundled_name
+from tactile_studio.provenance import describe, environment
 from tactile_studio.rig import SIM_TASKS, sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS
 from tactile_studio.tasks import task_spec
@@ -177,6 +178,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
         "replan_s": main,
         "replan_s_by_controller": by_controller,
         "date": _dt.date.today().isoformat(),
+        "environment": environment(),  # the versions and the CPU these numbers were measured with
         "paper": task_spec(cfg.task).paper,  # Table 1: median L2 mm (ball, stick), success (die)
         "config": {"steps": cfg.run.steps, "mpc": asdict(cfg.mpc), "mpc_plus": dict(cfg.plus),
                    "horizon": cfg.mpc.horizon_for(cfg.task),
@@ -229,7 +231,8 @@ def table_markdown(all_results: list[dict]) -> str:
                      "than the paper's (a fixed, tuned step length along the error); it is not in the paper.")
     levels = sorted({r.get("level", "ideal") for r in all_results})
     lines.append("")
-    lines.append(f"Simulator level: {', '.join(levels)}.")
+    lines.append(f"Simulator level: {', '.join(levels)}. Measured with {describe(all_results[0]['environment'])}."
+                 if "environment" in all_results[0] else f"Simulator level: {', '.join(levels)}.")
     lines.append("")
     lines.append("| task | controller | median L2 [mm] | p90 L2 [mm] | median MSE | episodes |")
     lines.append("|---|---|---|---|---|---|")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,9 +26,11 @@ def run(args: argparse.Namespace) -> int:
 
     from tactile_studio.bench.model_speed import compare_replan_times
     from tactile_studio.control.mpc import set_threads
+    from tactile_studio.provenance import describe
 
     if args.threads is not None:
         set_threads(args.threads)
+    print(f"measured with {describe()}; load average {os.getloadavg()[0]:.1f}")
     if args.planners:
         return _planners(args)
     rows = compare_replan_times({"fast": args.fast_replans, "paper": args.paper_replans}, samples=args.samples)

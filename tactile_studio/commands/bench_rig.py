@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from tactile_studio.rig import SIM_TASKS
 from tactile_studio.rig.sim.bench import LEVELS
@@ -25,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tactile_studio.bench.rig_speed import measure_rig_speeds
+    from tactile_studio.provenance import describe
+
+    print(f"measured with {describe()}; load average {os.getloadavg()[0]:.1f}")
 
     tasks = SIM_TASKS if args.task == "all" else (args.task,)
     levels = LEVELS if args.level == "both" else (args.level,)

@@ -1,7 +1,8 @@
 """The simulated rig's two levels, and every effect of the realistic *bench* level in one place.
 
 ``ideal``: the rig as it was built first: grippy contacts, a perfectly elastic gel, an exact
-stage and a clean camera. Kept bit for bit (``tests/test_sim_levels.py`` pins its episodes).
+stage and a clean camera. Kept bit for bit with the locked versions on one instruction set
+(``tests/test_pins.py`` pins its episodes).
 
 ``bench`` (the default): what the paper's real bench has and the ideal rig lacks. Each
 parameter below carries its value's physical source. They were fixed from those sources
