@@ -28,7 +28,9 @@ with, :mod:`tactile_studio.provenance`):
 
 The tolerances (:data:`TOLERANCE`) are fixed, each wider than twice the spread that float
 noise (:func:`float_noise`: relative 1e-13 noise on every velocity every 10 physics steps)
-was measured to cause, and narrower than what a 20 % change of a friction coefficient does
+was measured to cause (the spread saturates: 1e-15 and 1e-9 use the same share of each
+tolerance, 0.41-0.52 of the ball's, 0.25-0.5 of the die's counts, so the size of the
+rounding difference does not matter, only that the trajectories part), and narrower than what a 20 % change of a friction coefficient does
 (tests/test_pins.py runs both). ``record`` measures the noise spread again and refuses to
 write pins whose noise would use more than half a tolerance.
 

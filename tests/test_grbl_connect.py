@@ -33,7 +33,8 @@ def device(tmp_path):
 def rig_toml(tmp_path, device, *, feed_mm_min=6000.0) -> str:
     path = tmp_path / "rig.toml"
     path.write_text(f'[stage]\nkind = "grbl"\nport = "{device.port}"\nfeed_mm_min = {feed_mm_min}\n'
-                    'poll_interval_s = 0.02\n[sensor]\nkind = "camera"\ndevice = 97\n')
+                    'poll_interval_s = 0.02\n[sensor]\nkind = "camera"\ndevice = 97\n'
+                    '[guard]\nenabled = false\n')  # the stage alone: no camera here for the contact guard
     return str(path)
 
 

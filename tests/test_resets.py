@@ -88,10 +88,10 @@ def test_each_kind_parses(tmp_path):
         ('kind = "robot"', "reset.kind must be one of 'wait', 'serial', 'prompt', got 'robot'"),
         ('kind = "serial"', "reset.port is required for a 'serial' reset: give the resetter's own serial port"),
         ('kind = "serial"\nport = "/dev/ttyGRBL"', "reset.port '/dev/ttyGRBL' is the stage's port"),
-        ('seconds = -1.0', "ResetConfig.seconds must be a finite number >= 0"),
+        ('seconds = -1.0', "ResetConfig.seconds must be a number from 0 to 3600"),
         ('seconds = nan', "reset.seconds must be a finite number, got nan"),
         ('seconds = "2"', "reset.seconds must be a finite number, got '2' (string)"),
-        ('kind = "serial"\nport = "loop://"\nwait_s = -0.5', "ResetConfig.wait_s must be a finite number >= 0"),
+        ('kind = "serial"\nport = "loop://"\nwait_s = -0.5', "ResetConfig.wait_s must be a number from 0 to 3600"),
         ('kind = "serial"\nport = "loop://"\nbaud = 0', "ResetConfig.baud must be a positive integer"),
         ('second = 2.0', "unknown key reset.second (did you mean 'seconds'?); valid keys for [reset]: kind, seconds"),
         ('kind = "wait"\nport = "/dev/ttyUSB1"', "reset.port is for kind = 'serial', not 'wait'; a 'wait' reset "

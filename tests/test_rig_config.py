@@ -14,6 +14,7 @@ from tactile_studio.rig.camera import CameraConfig
 from tactile_studio.rig.config import SimSensorConfig, load_rig_config
 from tactile_studio.rig.grbl import GrblConfig, GrblStage
 from tactile_studio.rig.guard import GuardedStage
+from tactile_studio.rig.guard_config import GuardConfig
 from tactile_studio.rig.rig_build import SimFollowerSensor
 from tests import rig_files
 from tests.fakes import make_video
@@ -36,7 +37,15 @@ def test_the_shipped_example_validates():
 
 def test_minimal_file(tmp_path):
     cfg = load_rig_config(write(tmp_path, '[stage]\nkind = "grbl"\nport = "COM3"\n[sensor]\nkind = "camera"\n'))
-    assert cfg.stage.limits is None and cfg.stage.baud == 115200 and cfg.guard is None
+    assert cfg.stage.limits is None and cfg.stage.baud == 115200
+    assert cfg.guard == GuardConfig()  # the contact guard is on unless the file turns it off
+
+
+def test_the_guard_is_off_only_when_the_file_says_so(tmp_path):
+    base = '[stage]\nkind = "grbl"\nport = "COM3"\n[sensor]\nkind = "camera"\n'
+    assert load_rig_config(write(tmp_path, base + "[guard]\nenabled = false\n")).guard is None
+    assert load_rig_config(write(tmp_path, base + "[guard]\nenabled = true\n")).guard == GuardConfig()
+    assert load_rig_config(write(tmp_path, base + "[guard]\nmax_deviation = 40.0\n")).guard.max_deviation == 40.0
 
 
 @pytest.mark.parametrize(

@@ -73,11 +73,16 @@ def test_jog_outside_the_limits_is_an_error_and_nothing_moves(rig_toml, device, 
 
 def test_guarded_jog_needs_the_camera(rig_toml, device, capsys):
     _, broken = rig_toml
-    assert run(["stage", "--rig", broken, "jog", "-1", "0", "0"]) == 0  # no [guard]: the stage alone
-    with open(broken, "a") as f:
-        f.write("[guard]\nmax_deviation = 40.0\n")
+    text = open(broken).read()
+    assert run(["stage", "--rig", broken, "jog", "-1", "0", "0"]) == 2  # no [guard] table: the guard is on
+    assert "did not open" in capsys.readouterr().out and device.jogs_started == 0
+    with open(broken, "w") as f:
+        f.write(text + "[guard]\nmax_deviation = 40.0\n")
     assert run(["stage", "--rig", broken, "jog", "-1", "0", "0"]) == 2
-    assert "did not open" in capsys.readouterr().out and device.jogs_started == 1
+    with open(broken, "w") as f:
+        f.write(text + "[guard]\nenabled = false\n")
+    assert run(["stage", "--rig", broken, "jog", "-1", "0", "0"]) == 0  # the guard off: the stage alone
+    assert device.jogs_started == 1
 
 
 def test_bad_rig_specs(tmp_path, capsys):

@@ -47,6 +47,7 @@ TRAIN_CONFIGS = ("fast", "sharp", "tiny")  # --train-config overrides the tasks'
 MIN_TRAIN_STEPS = 20  # a scaled-down run still validates, checkpoints and evaluates its model
 BENCH_EPISODES = 30  # the paper: 30 trials per task
 STATE_FILE = "reproduce.json"
+STATE_FORMAT = 1  # reproduce.json's layout; another is refused on resume
 SAVE_EVERY_S = 5.0  # how often a running stage's wall time so far is written to the state file
 STAGE_NAMES = ("collect", "train", "bench")  # per task; then the report
 OPTIONS = {"tasks": "--task", "level": "--level", "fraction": "--fraction", "train_config": "--train-config",  # the plan by option
@@ -187,6 +188,7 @@ def open_state(out: Path, plan: Plan, settings: Settings) -> dict:
         state = _read(path, "move it away, or start over in a new --out")
         if not isinstance(state.get("plan"), dict) or not isinstance(state.get("stages"), dict):
             raise RecordingError(f"{path} holds no plan and stages: it was not written by tactile-studio reproduce")
+        _check_state(path, state)
         differences = plan_differences(state["plan"], wanted)
         if differences:
             raise ConfigError(f"{out} was started with another plan: {'; '.join(differences)}. Re-run with the "
@@ -195,10 +197,28 @@ def open_state(out: Path, plan: Plan, settings: Settings) -> dict:
         raise ConfigError(f"--out {out} already holds files but no {STATE_FILE}, so it is not a reproduce folder; "
                           "choose a new or empty --out")
     else:
-        state = {"format": 1, "created": _now(), "plan": wanted, "stages": {}, "runs": []}
+        state = {"format": STATE_FORMAT, "created": _now(), "plan": wanted, "stages": {}, "runs": []}
     state.setdefault("runs", []).append({"started": _now(), "command": settings.command,
                                          "workers": settings.workers, "threads": settings.threads})
     return state
+
+
+def _check_state(path: Path, state: dict) -> None:
+    """Refuse a stored state this version cannot resume: another format, or fields of the wrong type."""
+    fix = "move it away and start over in a new --out"
+    if state.get("format") != STATE_FORMAT:
+        raise RecordingError(f"{path}: format {state.get('format')!r}, this version reads format {STATE_FORMAT}; {fix}")
+    if not isinstance(state.get("runs", []), list):
+        raise RecordingError(f"{path}: 'runs' must be a list of runs, got {state['runs']!r}; {fix}")
+    for key, record in state["stages"].items():
+        if not isinstance(record, dict):
+            raise RecordingError(f"{path}: stage {key!r} must be an object, got {record!r}; {fix}")
+        for field_name, kinds in (("wall_s", (int, float)), ("attempts", (int,))):
+            value = record.get(field_name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, kinds)
+                                      or not math.isfinite(value) or value < 0):
+                raise RecordingError(f"{path}: stage {key!r}: {field_name} must be a number >= 0, got {value!r}; "
+                                     f"delete that stage's record to redo it, or {fix}")
 
 
 def save_state(out: Path, state: dict) -> None:

@@ -30,7 +30,7 @@ from tactile_studio.control.episode import run_episode
 from tactile_studio.control.mpc import default_threads
 from tactile_studio.control.records import write_run
 from tactile_studio.control.registry import MPC_CONTROLLERS, PLANNERS, build_controller, mpc_config
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig import open_rig, sim_spec
 from tactile_studio.rig.sim.bench import BenchEffects
 
@@ -89,6 +89,9 @@ def run_trial(rig, cfg, predictor, index: int, out: Path | None) -> Trial:
         run_dir = None
         if out is not None and cfg.save_runs:
             run_dir = write_run(out / "runs" / name / f"ep_{index:03d}", record)
+        if record.info.get("failed"):  # the steps so far are written; the benchmark cannot go on
+            raise RecordingError(f"trial {index}: the {name} run failed after {record.steps} steps: "
+                                 f"{record.info['failed']}" + (f" (its steps: {run_dir})" if run_dir else ""))
         m = record.metrics
         final = m.get("final_truth") or {}
         entries[name] = {"l2_mm": m["l2_mm"], "mse": m["mse"], "success": m["success"],

@@ -66,6 +66,9 @@ def run(args: argparse.Namespace) -> int:
     def ask(message: str) -> None:  # rig.toml's [reset] kind = "prompt": a person resets the object
         if cancel.is_set():  # Ctrl-C came during the lift: ask nobody
             raise Cancelled
+        if sys.stdin is None or sys.stdin.closed:
+            raise ConfigError("[reset] kind = \"prompt\" asks a person at this terminal, but standard input is "
+                              "closed: run collect from a terminal, or use kind = \"wait\" or \"serial\" in rig.toml")
         bar.clear()
         handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C must end input() at once
         try:

@@ -114,8 +114,8 @@ def run_capture(args: argparse.Namespace) -> int:
 
     check_directory_path(args.dir, option="--dir", what="a goals folder (it is created if missing)")
     store = GoalStore(args.dir)
-    if args.name:
-        store.check_free(args.name)  # a bad or taken name is refused before the rig opens
+    if args.name is not None:
+        store.check_free(args.name)  # a bad, empty or taken name is refused before the rig opens
     with open_rig(args.rig, seed=args.seed) as rig:
         goal = capture_goal(rig, store, name=args.name, at_mm=args.at, press_mm=args.press)
     native = store.paths(goal.name)[0]
@@ -130,6 +130,9 @@ def run_show(args: argparse.Namespace) -> int:
 
     if args.out is not None and args.out.suffix.lower() != ".png":
         raise ConfigError(f"--out must be a .png file, got {str(args.out)!r}")
+    if args.out is not None and (args.out.exists() or args.out.is_symlink()):
+        raise ConfigError(f"--out {args.out} exists; goals show never overwrites a file (it could be another "
+                          "goal's image): give a new path")
     store = _existing_store(args.dir)
     if store is None:
         raise RecordingError(f"no goals folder {args.dir}; give the folder with --dir, or capture a goal first "

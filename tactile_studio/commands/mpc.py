@@ -91,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from tactile_studio.control.episode import RunConfig, run_episode
+    from tactile_studio.control.goals import goal_of_image
     from tactile_studio.control.records import RunRecord, goal_from_file, write_run
     from tactile_studio.control.registry import (
         MPC_CONTROLLERS,
@@ -117,6 +118,12 @@ def run(args: argparse.Namespace) -> int:
         goal, warning = goal_from_file(args.goal, rig.sensor.native_size)
         if warning:
             print(f"warning: {warning}", file=sys.stderr)
+        stored = goal_of_image(args.goal)  # a goal of the store: its sidecar says its task and truth
+        if stored is not None and stored.task is not None and rig.task is not None and stored.task != rig.task:
+            raise ConfigError(f"{args.goal} is goal {stored.name!r} of the {stored.task!r} task (captured on "
+                              f"{stored.rig or 'an unknown rig'}); this rig is the {rig.task!r} task: capture a goal "
+                              f"on this rig (tactile-studio goals capture --rig {args.rig})")
+        goal_truth = stored.truth if stored is not None and rig.is_simulated else None
         predictor = load_model(args.model, rig.task, level) if needs_model else None
         controller = build_controller(
             args.controller, task=rig.task, level=level, predictor=predictor, rng=np.random.default_rng([args.seed, 2]),
@@ -133,12 +140,21 @@ def run(args: argparse.Namespace) -> int:
         with _ctrl_c_cancels(cancel):
             record: RunRecord = run_episode(rig, controller, goal, config=RunConfig(steps=args.steps),
                                             rng=np.random.default_rng([args.seed, 1]), progress=on_step,
-                                            cancel=cancel)
+                                            cancel=cancel, goal_truth=goal_truth)
     write_run(out, record)
     m = record.metrics
     replan = record.info.get("replan_s_median")
     print(f"wrote {out}: {record.steps} steps, final image MSE {m['mse']:.5f}"
+          + (f", final centroid distance {m['l2_mm']:.2f} mm" if m.get("l2_mm") is not None else "")
+          + (f", die {'on' if m['success'] else 'not on'} the goal face" if m.get("success") is not None else "")
           + (f", median replan {replan:.3f} s" if replan is not None and planner else ""))
+    if record.info.get("failed"):
+        end = record.info.get("end_position_mm")
+        where = (f"the sensor was lifted to z {end[2]:.2f} mm" if end is not None
+                 else "the sensor could not be lifted: check the machine")
+        print(f"the run failed after {record.steps} of {args.steps} steps: {record.info['failed']}; {where}; "
+              f"the steps so far are in {out}", file=sys.stderr)
+        return 1
     if record.info.get("stopped"):
         print(f"the stage stopped the run: {record.info['stopped']}", file=sys.stderr)
         return 1

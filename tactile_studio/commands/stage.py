@@ -1,8 +1,8 @@
 """``tactile-studio stage``: check a stage from a shell (status, jog, home, unlock, stop).
 
 With a ``rig.toml`` only the stage is opened (no camera needed, so an unplugged camera
-never keeps you from stopping), except for ``jog`` on a rig with a ``[guard]``: then the
-whole rig opens so that the contact guard protects the gel. Ctrl-C during ``jog`` stops the
+never keeps you from stopping), except for ``jog``: it opens the whole rig, so that the contact
+guard (on unless ``[guard] enabled = false``) protects the gel. Ctrl-C during ``jog`` stops the
 machine (a feed hold: it ramps down and keeps its position) and leaves the stage locked.
 
 A GRBL port belongs to one program at a time: while another one drives the machine (the

@@ -35,8 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace, *, prefix: str = "") -> int:
+    from tactile_studio.fileio import check_directory_path
     from tactile_studio.studio.app import StudioConfig, serve
 
+    check_directory_path(getattr(args, f"{prefix}workspace"), option="--workspace",
+                         what="the studio's workspace folder (it is created if missing)")  # before any device opens
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     config = StudioConfig(rig=getattr(args, f"{prefix}rig"), host=getattr(args, f"{prefix}host"),
                           port=getattr(args, f"{prefix}port"), workspace=getattr(args, f"{prefix}workspace"),

@@ -9,9 +9,10 @@ and sent through the contact guard. These are the same rules as
 :mod:`tactile_studio.data.collect`: both configs are a
 :class:`~tactile_studio.rig.contact.ContactProtocol`.
 
-Cancel and STOP are handled here, so the CLI's Ctrl-C and the studio's Cancel behave the
-same: every move first checks the cancel event, a cancelled run lifts the sensor and
-returns the steps so far. The record is a :class:`~tactile_studio.control.records.RunRecord`
+Cancel, STOP and failures are handled here, so the CLI's Ctrl-C and the studio's Cancel behave
+the same: every move first checks the cancel event, a cancelled run lifts the sensor and
+returns the steps so far; a run that fails lifts too (never after a STOP) and returns the steps
+so far marked ``failed``. The record is a :class:`~tactile_studio.control.records.RunRecord`
 (:mod:`tactile_studio.control.records` writes and reads run directories).
 """
 
@@ -28,7 +29,7 @@ import numpy as np
 from tactile_studio.control import Controller, ControlStep, Observation
 from tactile_studio.control.records import RunRecord, final_metrics, truth_dict
 from tactile_studio.errors import ConfigError, StageAlarmError, TactileStudioError
-from tactile_studio.rig.base import MODEL_SIZE, Rig, lift
+from tactile_studio.rig.base import MODEL_SIZE, Rig, lift, lift_after_failure
 from tactile_studio.rig.contact import ContactProtocol, DepthBand, guarded_stage, in_contact, press_to_contact
 from tactile_studio.rig.images import to_model_image
 
@@ -157,18 +158,10 @@ class RigSession:
         self.commanded = lift(self.stage, None if self.rig.start_mm is None else self.rig.start_mm[2])
 
     def lift_after_stop(self) -> np.ndarray | None:
-        """Lift off after a cancelled run, as :meth:`lift` but never refused by the cancel and never
-        after a STOP (a locked stage stays where it is); returns where the stage ended, None if it
-        could not move."""
-        stage = self._guarded  # without the cancel check
-        if stage.state == "locked":
-            return None
-        try:
-            lift(stage, None if self.rig.start_mm is None else self.rig.start_mm[2])
-        except TactileStudioError as exc:
-            log.warning("could not lift the sensor after the run: %s", exc)
-            return None
-        return np.asarray(stage.position_mm, dtype=float)
+        """Lift off after a cancelled or failed run, as :meth:`lift` but never refused by the cancel
+        and never after a STOP or an alarm (a locked stage stays where it is); returns where the
+        stage ended, None if it could not move (the reason is logged)."""
+        return lift_after_failure(self._guarded, None if self.rig.start_mm is None else self.rig.start_mm[2])
 
 
 Progress = Callable[[int, ControlStep, np.ndarray], None]  # (step, answer, frame before it)
@@ -193,7 +186,10 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         lift: lift the sensor off after the final frame.
 
     A STOP (the stage locked) or an alarm during a step ends the run there too: the record
-    says ``stopped`` and why, and the stage is left where it stopped.
+    says ``stopped`` and why, and the stage is left where it stopped. Any other error during a
+    step (the controller or its model raised, the port was lost...) ends the run with the steps
+    so far: the sensor is lifted first where the stage can still move, and the record says
+    ``failed`` and why (the caller writes it and reports the failure).
 
     Raises:
         RunCancelled: cancelled, or the stage stopped, before the first step (the sensor is
@@ -208,48 +204,63 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         raise RunCancelled("cancelled before the run started") from None
     except StageAlarmError as exc:
         if session.stage.state != "locked" and not (cancel is not None and cancel.is_set()):
+            session.lift_after_stop()
             raise
         raise RunCancelled(f"stopped before the run started: {exc}") from None
+    except Exception:
+        session.lift_after_stop()  # a failed press: lift before reporting (never after a STOP)
+        raise
     controller.reset(goal, session.background)
     frames, natives, positions, truths, forces = [], [], [], [], []
     executed_all, commanded_all, answers = [], [], []
 
-    def observe() -> np.ndarray:
+    def observe() -> np.ndarray:  # all or nothing: a failure part-way leaves the lists as they were
         frame = rig.sensor.read()
+        position = np.asarray(session.stage.position_mm, dtype=np.float32)
+        truth, force = truth_dict(rig.ground_truth()), rig.force_n()
         frames.append(to_model_image(frame, MODEL_SIZE))
         if cfg.save_native:
             natives.append(frame)
-        positions.append(np.asarray(session.stage.position_mm, dtype=np.float32))
-        truths.append(truth_dict(rig.ground_truth()))
-        force = rig.force_n()
+        positions.append(position)
+        truths.append(truth)
         forces.append(np.nan if force is None else force)
         return frame
 
     t_start = time.perf_counter()
-    frame, executed, cancelled, stopped = observe(), None, False, None
+    try:
+        frame = observe()
+    except Exception:
+        session.lift_after_stop()
+        raise
+    executed, cancelled, stopped, failed = None, False, None, None
     for step in range(cfg.steps):
         if cancel is not None and cancel.is_set():
             cancelled = True
             break
-        answer = controller.act(Observation(frame=frame, executed_mm=executed, position_mm=positions[-1], step=step))
-        session.band.update(rig.force_n(), session.in_contact(frame))
         try:
+            answer = controller.act(Observation(frame=frame, executed_mm=executed, position_mm=positions[-1],
+                                                step=step))
+            session.band.update(rig.force_n(), session.in_contact(frame))
             executed = session.move(answer.action_mm)
+            before, frame = frame, observe()
         except _Cancelled:  # cancelled while the controller was deciding: its answer is dropped
             cancelled = True
             break
         except StageAlarmError as exc:  # STOP, an alarm, a hold: the stage ended the run
             stopped = str(exc)
             break
+        except Exception as exc:  # the controller, the model, a lost port...: keep the steps so far
+            failed = f"{type(exc).__name__}: {exc}"
+            log.warning("the run failed at step %d: %s", step, failed)
+            break
         commanded_all.append(np.asarray(answer.action_mm, dtype=np.float32).reshape(3))
         executed_all.append(executed.astype(np.float32))
         answers.append(answer)
         if progress is not None:
-            progress(step, answer, frame)
-        frame = observe()
+            progress(step, answer, before)
     final_truth = truths[-1]
     end_mm = None
-    if cancelled:
+    if cancelled or failed is not None:  # lift before reporting, unless the stage is stopped
         end_mm = session.lift_after_stop()
     elif lift and stopped is None:
         session.lift()
@@ -262,6 +273,8 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
             "replan_s_median": float(np.median(replan)) if replan.size else None}
     if stopped is not None:
         info["stopped"] = stopped
+    if failed is not None:
+        info["failed"] = failed
     if end_mm is not None:
         info["end_position_mm"] = [float(v) for v in end_mm]
     return RunRecord(controller=controller.name, rig=rig.spec, task=rig.task, goal=np.asarray(goal),

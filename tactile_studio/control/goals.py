@@ -86,6 +86,19 @@ def offered_goals(goals: list[Goal], task: str | None) -> tuple[list[Goal], list
     return mine, [g for g in goals if g.task not in (None, task)]
 
 
+def goal_of_image(path: Path) -> Goal | None:
+    """The stored goal whose image ``path`` is (``NAME.png`` or ``NAME_48x64.png`` beside its
+    ``NAME.json``), as :meth:`GoalStore.get` reads it; None for any other image file."""
+    path = Path(path)
+    stem = path.stem[: -len(MODEL_SUFFIX)] if path.stem.endswith(MODEL_SUFFIX) else path.stem
+    if path.suffix.lower() != ".png" or not (path.parent / f"{stem}.json").is_file():
+        return None
+    try:
+        return GoalStore(path.parent).get(stem)
+    except RecordingError:  # not a valid goal name, or its sidecar is refused: a plain image then
+        return None
+
+
 def capture_truth(rig) -> dict | None:
     """What a simulated rig knows now, for a goal's sidecar (None on hardware)."""
     if rig is None or not rig.is_simulated:

@@ -34,7 +34,7 @@ import torch
 
 from tactile_studio.control import MPC_PAPER, ControlStep, Observation
 from tactile_studio.control.cem import CEM, CEMConfig, shift_plan
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import to_model_image
 from tactile_studio.tasks import task_spec
@@ -247,6 +247,10 @@ class TactileMPC:
                 init = self._prev_mean  # already moved one step on (see _shift_fraction)
             result = self.planner.optimize(cost_fn, horizon=self.blocks, dim=3, lower=-bound, upper=bound,
                                            init_mean=init)
+        if best["plan"] is None:  # no sample had a finite cost: NaN weights, or a model that diverged
+            raise RecordingError("the model's predictions are not finite (NaN or infinite costs for every "
+                             f"one of {result.evaluations} plans): its weights are broken; retrain it or "
+                             "choose another --model")
         cem_cost = float(result.best_cost)
         if self.config.refine_steps:
             self._refine(state, result.top[: self.config.refine_top], bound, best)

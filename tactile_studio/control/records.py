@@ -128,6 +128,15 @@ def _write(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
 
 
+def run_ending(info: dict) -> str | None:
+    """How a run ended early, from its ``info``: ``failed`` (the runner caught an error), ``stopped``
+    (a STOP or an alarm), ``cancelled``; None for a run that did all its steps."""
+    for word in ("failed", "stopped", "cancelled"):
+        if info.get(word):
+            return word
+    return None
+
+
 def write_run(run_dir: Path, record: RunRecord) -> Path:
     """Write ``record`` to ``run_dir`` atomically (RecordingError if it exists already)."""
     run_dir = Path(run_dir)

@@ -38,7 +38,7 @@ from tactile_studio.data.resets import ResetHook, reset_for
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
-from tactile_studio.rig.base import lift
+from tactile_studio.rig.base import lift, lift_after_failure
 from tactile_studio.rig.contact import ContactProtocol, DepthBand, guarded_stage, in_contact, press_to_contact
 from tactile_studio.tasks import task_spec
 
@@ -111,6 +111,16 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
     start = rig.start_mm if rig.start_mm is not None else np.asarray(stage.position_mm)
     jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
     stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
+
+    try:
+        return _explore(rig, cfg, rng, stage, limits, background, start, cancel)
+    except Exception:  # a failed or cancelled episode is dropped; lift first (never after a STOP)
+        lift_after_failure(stage, start[2])
+        raise
+
+
+def _explore(rig, cfg, rng, stage, limits, background, start, cancel) -> Episode:
+    """The episode's body after the reset and the move to the start (see :func:`collect_episode`)."""
 
     def check_cancel():
         if cancel is not None and cancel.is_set():
@@ -284,6 +294,10 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
     if workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {workers}")
     check_directory_path(root, option="--out", what="a dataset directory (it is created if missing)")
+    if root.is_dir() and not (root / "meta.json").exists() and not episode_indices(root) and any(
+            not p.name.startswith(".") for p in root.iterdir()):
+        raise ConfigError(f"--out {root} holds files but no dataset (no meta.json): collection writes only into a "
+                          "new or empty folder, or a dataset it continues with --resume; choose another --out")
     with open_rig(rig_spec, seed=cfg.seed) as rig:
         cfg = cfg.for_task(rig.task)
         meta = _meta_for(rig, cfg)

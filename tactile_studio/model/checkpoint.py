@@ -197,6 +197,11 @@ def load_predictor(spec: str | Path, *, task: str | None = None, image_size: tup
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()})
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise RecordingError(f"{path}: checkpoint does not match this version's predictor ({exc})") from None
+    broken = [name for name, t in model.named_parameters() if not torch.isfinite(t).all()]
+    if broken:
+        raise RecordingError(f"{path}: {len(broken)} of the model's weight tensors are not finite (NaN or "
+                             f"infinite, e.g. {broken[0]}): training diverged or the file is damaged; retrain, "
+                             "or resume from an earlier checkpoint")
     std = model.action_std_mm
     if not (np.isfinite(std).all() and (std > 0).all()):  # the buffer in the weights, not only the field
         raise RecordingError(f"{path}: malformed checkpoint: its action normalisation is {std.tolist()} mm, "
@@ -223,6 +228,13 @@ def export_model(src: str | Path, dst: Path) -> Path:
     blocking = next((p for p in dst.parents if p.exists() and not p.is_dir()), None)
     if blocking is not None:
         raise ConfigError(f"cannot write {dst}: {blocking} is a file, not a directory")
-    model = load_predictor(src)
+    source = resolve_model(src)
+    if dst.exists():
+        same = dst.resolve() == Path(source).resolve()
+        raise ConfigError(f"{dst} exists" + (" and is the checkpoint being exported: writing there would replace the "
+                                              "training checkpoint (and its optimizer state) with the float16 copy"
+                                              if same else "; an export never overwrites a file")
+                          + "; give a new file, e.g. " + str(dst.with_name(dst.stem + "-export.pt")))
+    model = load_predictor(source)
     save_checkpoint(Path(dst), model, dataset=model.dataset_meta, half=True)
     return Path(dst)

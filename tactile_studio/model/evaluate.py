@@ -114,10 +114,17 @@ def write_report(model_dir: Path, data_dir: Path, final) -> dict:
 
     model_dir, data_dir = Path(model_dir), Path(data_dir)
     model = load_predictor(model_dir)
-    ev = evaluate(model, data_dir)
-    write_png(model_dir / "strip.png", strip_for_window(model, data_dir))
+    c = model.context_frames
+    split = "val"
+    if len(TrainingWindows(data_dir, split="val", context=c, future=min(15, _max_future(data_dir, c)))) == 0:
+        split = "train"  # too few episodes to hold any out (one, say): say so rather than fail
+    ev = evaluate(model, data_dir, split=split)
+    write_png(model_dir / "strip.png", strip_for_window(model, data_dir, split=split))
     report = {"steps": final.step, "train_loss": final.loss, "val_loss": final.val_loss, "wall_s": final.elapsed_s,
               "per_step_mse": ev.per_step_mse.tolist(), "per_step_copy_last": ev.per_step_copy_last.tolist(),
-              "ratio_last_step": ev.ratio_at(len(ev.per_step_mse)), "windows": ev.windows}
+              "ratio_last_step": ev.ratio_at(len(ev.per_step_mse)), "windows": ev.windows, "split": split}
+    if split == "train":
+        report["note"] = ("the dataset has too few episodes to hold one out, so these figures are on the training "
+                          "episodes: they say nothing about held-out error; collect more episodes")
     atomic_write_bytes(model_dir / "eval.json", lambda f: f.write(json.dumps(report, indent=2).encode()))
     return report

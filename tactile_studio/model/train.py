@@ -62,7 +62,14 @@ class TrainConfig:
                               f"got {self.lr_decay_steps!r}")
         if not 0 < self.lr_final_fraction <= 1:
             raise ConfigError(f"TrainConfig.lr_final_fraction must be in (0, 1], got {self.lr_final_fraction!r}")
+        if self.batch_size > MAX_BATCH_SIZE:
+            raise ConfigError(f"TrainConfig.batch_size must be at most {MAX_BATCH_SIZE} windows (the paper's is 32), "
+                              f"got {self.batch_size}")
         config_for(self.config)  # raises for an unknown name
+        _device(self.device)  # raises for a device this machine does not have
+
+
+MAX_BATCH_SIZE = 4096  # windows per step; beyond it one batch of 48x64 clips alone takes gigabytes
 
 
 @dataclass(frozen=True)
@@ -80,9 +87,23 @@ class TrainProgress:
 
 
 def _device(name: str) -> torch.device:
+    """``auto`` (CUDA when present, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``: ConfigError if this
+    machine has no such device."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"unknown device {name!r}: use auto, cpu, cuda or cuda:N") from None
+    if device.type == "cpu":
+        return device
+    if device.type != "cuda":
+        raise ConfigError(f"device {name!r}: training runs on auto, cpu, cuda or cuda:N")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r}: this torch ({torch.__version__}) sees no CUDA GPU; use cpu or auto")
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+    return device
 
 
 def _distributed() -> tuple[int, int]:

@@ -6,6 +6,7 @@ sensor up, away from the object. Images are RGB ``uint8 (H, W, 3)``.
 
 from __future__ import annotations
 
+import logging
 import math
 import numbers
 import time
@@ -16,6 +17,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from tactile_studio.errors import ConfigError, StageLimitError
+
+log = logging.getLogger(__name__)
 
 AXES = ("x", "y", "z")
 MODEL_SIZE = (48, 64)  # (H, W) of the image the predictive model sees, as in the paper.
@@ -229,6 +232,22 @@ def lift(stage: Stage, z_mm: float | None = None, *, clearance_mm: float = 1.0) 
     return target
 
 
+def lift_after_failure(stage: Stage, z_mm: float | None = None) -> np.ndarray | None:
+    """:func:`lift`, after a run, a job or a collection failed or was cancelled: never after a STOP
+    or an alarm (a ``locked`` stage stays where it stopped) nor on a lost one (``fault``), and never
+    raising (a lost port must not hide the failure being reported). Returns where the stage ended,
+    None where it did not move (the reason is logged)."""
+    try:
+        if stage.state in ("locked", "fault"):
+            log.warning("the sensor was not lifted: the stage is %s", stage.state)
+            return None
+        lift(stage, z_mm)
+        return np.asarray(stage.position_mm, dtype=float)
+    except Exception as exc:
+        log.warning("could not lift the sensor: %s", exc)
+        return None
+
+
 @runtime_checkable
 class TactileSensor(Protocol):
     """A GelSight-style sensor: a camera looking at an elastomer gel."""
@@ -286,6 +305,7 @@ class Rig:
         # rig.toml's [reset] (a rig.config.ResetConfig): how collection brings the object back on
         # hardware; None: the default, and always on simulated rigs. Not ``reset``: that is the method.
         self.reset_config = reset_config
+        self.warnings: list[str] = []  # what a person must know before moving it (the studio shows them)
 
     @property
     def is_simulated(self) -> bool:

@@ -9,7 +9,7 @@ A rig file names a stage and a sensor; either may be ``sim``::
     [sensor]
     kind = "camera"
     device = 0
-    [guard]                    # optional contact guard
+    [guard]                    # the contact guard: on without this table; enabled = false turns it off
     max_deviation = 60.0
     [reset]                    # optional: how the object gets back between episodes (hardware)
     kind = "wait"
@@ -36,7 +36,7 @@ except ModuleNotFoundError:  # Python 3.10
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import Limits
 from tactile_studio.rig.camera import CameraConfig
-from tactile_studio.rig.grbl import GrblConfig
+from tactile_studio.rig.grbl import MAX_BAUD, GrblConfig
 from tactile_studio.rig.guard_config import GuardConfig
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 from tactile_studio.tasks import TASK_NAMES as TASKS
@@ -61,9 +61,12 @@ class SimSensorConfig:
 RESET_KINDS = ("wait", "serial", "prompt")
 
 
+MAX_WAIT_S = 3600.0  # a reset that takes longer than an hour is a mistake (and 1e12 s overflows sleep())
+
+
 def _non_negative(owner: str, name: str, value, what: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-        raise ConfigError(f"{owner}.{name} must be a finite number >= 0 ({what}), got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_WAIT_S:
+        raise ConfigError(f"{owner}.{name} must be a number from 0 to {MAX_WAIT_S:g} ({what}), got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -87,8 +90,9 @@ class ResetConfig:
                               f"got {self.kind!r}")
         _non_negative("ResetConfig", "seconds", self.seconds, "seconds to wait")
         _non_negative("ResetConfig", "wait_s", self.wait_s, "seconds to wait for the resetter's answer")
-        if isinstance(self.baud, bool) or not isinstance(self.baud, int) or self.baud <= 0:
-            raise ConfigError(f"ResetConfig.baud must be a positive integer such as 115200, got {self.baud!r}")
+        if isinstance(self.baud, bool) or not isinstance(self.baud, int) or not 0 < self.baud <= MAX_BAUD:
+            raise ConfigError(f"ResetConfig.baud must be a positive integer of at most {MAX_BAUD} such as 115200, "
+                              f"got {self.baud!r}")
         if not isinstance(self.line, str) or not self.line.strip() or "\n" in self.line.strip() \
                 or "\r" in self.line.strip():
             raise ConfigError(f"ResetConfig.line must be one non-empty line of text such as \"RESET\", got {self.line!r}")
@@ -109,7 +113,7 @@ class RigConfig:
     task: str | None
     stage: GrblConfig | SimStageConfig
     sensor: CameraConfig | SimSensorConfig
-    guard: GuardConfig | None
+    guard: GuardConfig | None  # None only where [guard] says enabled = false: the default is on
     level: str = DEFAULT_LEVEL  # the simulator level of the simulated parts
     reset: ResetConfig | None = None  # [reset]; None: the default (a 2 s wait on hardware)
 
@@ -320,7 +324,7 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
             raise ConfigError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
         stage = _parse_stage(data["stage"])
         sensor = _parse_sensor(data["sensor"])
-        guard = _parse_guard(data["guard"]) if "guard" in data else None
+        guard = _parse_guard(data["guard"]) if "guard" in data else GuardConfig()  # on unless turned off
         reset = _parse_reset(data["reset"], stage) if "reset" in data else None
         simulated = isinstance(stage, SimStageConfig) or isinstance(sensor, SimSensorConfig)
         if simulated and task is None:

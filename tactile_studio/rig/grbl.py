@@ -44,10 +44,20 @@ log = logging.getLogger(__name__)
 _BUSY_STATES = ("Run", "Jog", "Home")
 
 
+# What the serial layer, the OS's timers and a person waiting can honour (a timeout of 1e12 s
+# overflows select(); a baud beyond a few Mbaud is no UART's).
+MAX_BAUD = 4_000_000
+UPPER = {"feed_mm_min": (100_000.0, "mm/min"), "connect_timeout_s": (600.0, "s"), "command_timeout_s": (600.0, "s"),
+         "motion_margin_s": (3600.0, "s"), "homing_timeout_s": (3600.0, "s"), "poll_interval_s": (10.0, "s"),
+         "stop_timeout_s": (600.0, "s"), "position_tolerance_mm": (10.0, "mm"), "boot_wait_s": (60.0, "s")}
+
+
 def _positive(obj, name: str) -> None:
     value = getattr(obj, name)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"GrblConfig.{name} must be a positive number, got {value!r}")
+    top, unit = UPPER[name]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0 \
+            or value > top:
+        raise ConfigError(f"GrblConfig.{name} must be a positive number of at most {top:g} {unit}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -71,15 +81,17 @@ class GrblConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.port, str) or not self.port.strip():
             raise ConfigError(f"GrblConfig.port must name a serial port or URL such as /dev/ttyUSB0, got {self.port!r}")
-        if isinstance(self.baud, bool) or not isinstance(self.baud, int) or self.baud <= 0:
-            raise ConfigError(f"GrblConfig.baud must be a positive integer such as 115200, got {self.baud!r}")
+        if isinstance(self.baud, bool) or not isinstance(self.baud, int) or not 0 < self.baud <= MAX_BAUD:
+            raise ConfigError(f"GrblConfig.baud must be a positive integer of at most {MAX_BAUD} such as 115200, "
+                              f"got {self.baud!r}")
         for name in ("feed_mm_min", "connect_timeout_s", "command_timeout_s", "motion_margin_s",
                      "homing_timeout_s", "poll_interval_s", "stop_timeout_s", "position_tolerance_mm"):
             _positive(self, name)
         if isinstance(self.boot_wait_s, bool) or not isinstance(self.boot_wait_s, (int, float)) or not (
-            0 <= self.boot_wait_s < math.inf
+            0 <= self.boot_wait_s <= UPPER["boot_wait_s"][0]
         ):
-            raise ConfigError(f"GrblConfig.boot_wait_s must be a number >= 0, got {self.boot_wait_s!r}")
+            raise ConfigError(f"GrblConfig.boot_wait_s must be a number from 0 to {UPPER['boot_wait_s'][0]:g} s, "
+                              f"got {self.boot_wait_s!r}")
         if self.limits is not None and not isinstance(self.limits, Limits):
             raise ConfigError(f"GrblConfig.limits must be a Limits or None, got {self.limits!r}")
         if self.start_mm is not None:

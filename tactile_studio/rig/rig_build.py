@@ -8,6 +8,7 @@ the real carriage).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import numpy as np
@@ -18,6 +19,8 @@ from tactile_studio.rig.camera import CameraSensor
 from tactile_studio.rig.config import RigConfig, SimSensorConfig, SimStageConfig, load_rig_config
 from tactile_studio.rig.grbl import GrblStage
 from tactile_studio.rig.guard import GuardedStage
+
+log = logging.getLogger(__name__)
 
 
 def _open_sim_rig(task: str, level: str, seed) -> Rig:
@@ -127,7 +130,12 @@ def build_rig(config: RigConfig, *, seed=0) -> Rig:
             stage.close()
             raise
         rig = Rig(stage, sensor, spec=spec, task=task, start_mm=config.stage.start_mm, reset_config=config.reset)
-    if config.guard is not None:
+    if config.guard is None:  # only where the file says [guard] enabled = false
+        message = (f"the contact guard is off ([guard] enabled = false in {spec}): nothing stops the sensor "
+                   "pressing too hard into the object; delete that line to turn it back on")
+        rig.warnings.append(message)
+        log.warning(message)
+    else:
         guard = config.guard
         stiffness = sim.gel_stiffness_n_per_mm if sim is not None else None
         if guard.gel_stiffness_n_per_mm is None and stiffness is not None:

@@ -179,7 +179,7 @@ class Studio:
         from tactile_studio.studio.stage3d import Stage3D
 
         state = StudioState(rig, self.config.workspace)
-        runner = JobRunner(state.hardware)
+        runner = JobRunner(state.hardware, after_failure=lambda job: state.lift_clear())
         state.cancel_jobs = runner.cancel
         state.set_notify_sink(self._notify_all)
         self.state, self.runner = state, runner
@@ -187,8 +187,8 @@ class Studio:
         gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         gui.add_markdown(f"**tactile-studio** &nbsp; rig `{state.spec}` &nbsp; workspace `{state.workspace}`")
         warning = host_warning(self.config.host)
-        if warning:
-            gui.add_markdown(f"**{warning}**")
+        for text in ([warning] if warning else []) + [f"WARNING: {w}" for w in getattr(rig, "warnings", [])]:
+            gui.add_markdown(f"**{text}**")
         jog = JogPanel(state)
         # Left column: STOP, Unlock, the readout and the live sensor. It is short, so nothing
         # scrolls STOP out of sight; the tabs (right) may scroll freely.

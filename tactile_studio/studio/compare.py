@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio import imageio
-from tactile_studio.control.records import centroid_l2_mm, image_mse
+from tactile_studio.control.records import centroid_l2_mm, image_mse, run_ending
 from tactile_studio.studio import workspace
 from tactile_studio.studio.curves import Series, plot_curves
 from tactile_studio.studio.strips import PANEL_COLS, PANEL_SCALE, grid, tile, vstack
@@ -49,7 +49,7 @@ class RunRow:
     success: bool | None  # die: the goal face on top
     l2_missing: str | None  # why there is no l2_mm
     steps: int
-    cancelled: bool
+    ended: str | None  # cancelled | stopped | failed (records.run_ending); None: all its steps
     mtime: float
 
     @property
@@ -62,7 +62,7 @@ class RunRow:
             f"MSE {self.mse:.5f}" if self.mse is not None else "no metrics")
         if self.success is not None:
             text += ", success" if self.success else ", missed"
-        return text + (", cancelled" if self.cancelled else "")
+        return text + (f", {self.ended}" if self.ended else "")
 
 
 _ROWS: dict[tuple[str, int], RunRow] = {}  # (run.json path, mtime_ns) -> row: a refresh rereads only new runs
@@ -93,7 +93,7 @@ def run_row(run_dir: Path, runs_dir: Path) -> RunRow:
                  goal_digest=digest, l2_mm=_num(metrics.get("l2_mm")), mse=_num(metrics.get("mse")),
                  success=metrics.get("success") if isinstance(metrics.get("success"), bool) else None,
                  l2_missing=metrics.get("l2_missing") if isinstance(metrics.get("l2_missing"), str) else None,
-                 steps=int(steps) if isinstance(steps, int) else 0, cancelled=bool(info.get("cancelled")),
+                 steps=int(steps) if isinstance(steps, int) else 0, ended=run_ending(info),
                  mtime=workspace.mtime(meta_path))
     _ROWS[key] = row
     return row
@@ -135,7 +135,7 @@ def compare_table(rows: list[RunRow]) -> str:
     head = "| # | run | controller | final L2 [mm] | image MSE |" + (" die |" if die else "") + " steps |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for i, r in enumerate(rows, 1):
-        cells = [str(i), r.name, r.controller + (" (cancelled)" if r.cancelled else ""),
+        cells = [str(i), r.name, r.controller + (f" ({r.ended})" if r.ended else ""),
                  _cell(r.l2_mm, ".3f"), _cell(r.mse, ".5f")]
         if die:
             cells.append("-" if r.success is None else ("success" if r.success else "missed"))

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_studio.errors import ConfigError
+from tactile_studio.errors import ConfigError, RecordingError
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +166,10 @@ def run_toward_goal(rig, controller, goal: RunGoal, *, steps: int, run_dir: Path
     if len(cost_x) >= 2:
         info["plot"] = {"title": cost_title, "x": list(cost_x), "y": list(cost_y)}
     progress(info)
+    if record.info.get("failed"):  # written first, then reported as the job's failure
+        raise RecordingError(f"the run failed after {record.steps} steps ({record.info['failed']}); "
+                             f"the sensor was lifted where the stage could move, and the steps so far are "
+                             f"in runs/{run_dir.name}")
     return {"run": str(run_dir), "steps": record.steps, "mse": mse, "l2_mm": record.metrics.get("l2_mm"),
             "success": record.metrics.get("success"), "goal": goal.info["name"], "cancelled": record.info["cancelled"]}
 

@@ -6,7 +6,8 @@ A job is a plain function ``run(progress, cancel) -> result``: ``progress(dict)`
 
     idle --submit--> running --cancel()--> cancelling --> cancelled
                         |--> done                  (returned normally)
-                        '--> failed                (raised; the reason becomes a notification)
+                        '--> failed                (raised; the reason becomes a notification,
+                                                    after ``after_failure``: the studio lifts the sensor)
 
 A job that drives the studio's stage (``uses_hardware``) holds the studio's hardware lock
 for its whole run, so jog clicks are refused meanwhile. However the job ends (returns,
@@ -74,10 +75,14 @@ class JobRunner:
     Args:
         hardware: the studio's hardware lock, taken for jobs with ``uses_hardware``.
         hardware_timeout_s: how long a hardware job waits for a jog in flight to finish.
+        after_failure: called when a hardware job raised, before the failure is reported and
+            while the job still holds the hardware lock (the studio lifts the sensor there).
     """
 
-    def __init__(self, hardware: HardwareLock | None = None, *, hardware_timeout_s: float = 2.0):
+    def __init__(self, hardware: HardwareLock | None = None, *, hardware_timeout_s: float = 2.0,
+                 after_failure: Callable[[Job], None] | None = None):
         self.hardware = hardware
+        self.after_failure = after_failure
         self.hardware_timeout_s = hardware_timeout_s
         self._lock = threading.Lock()
         self._status = JobStatus()
@@ -140,6 +145,11 @@ class JobRunner:
             if not cancel.is_set():
                 log.exception("job %s failed", job.name)
             error = f"{exc.__class__.__name__}: {exc}" if not isinstance(exc, TactileStudioError) else str(exc)
+            if job.uses_hardware and self.after_failure is not None:
+                try:
+                    self.after_failure(job)
+                except Exception:
+                    log.exception("making the stage safe after job %s failed", job.name)
         finally:
             if job.uses_hardware and self.hardware is not None:
                 try:

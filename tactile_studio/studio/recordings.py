@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio import imageio
+from tactile_studio.control.records import run_ending
 from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_meta
 from tactile_studio.errors import RecordingError
 from tactile_studio.studio import workspace
@@ -140,8 +141,11 @@ def _goal_line(record) -> str:
 def run_summary(root: Path, record) -> str:
     """The markdown beside a run: what ran toward which goal, how it ended (in task units), its timings."""
     info, metrics = record.info, record.metrics
+    ending = run_ending(info)
     lines = [f"**{root.name}**: {record.controller} on `{record.rig}`, {record.steps} steps"
-             + (" (**cancelled**)" if info.get("cancelled") else ""), _goal_line(record)]
+             + (f" (**{ending}**)" if ending else ""), _goal_line(record)]
+    if info.get("failed"):
+        lines.append(f"- failed: {info['failed']}")
     if metrics.get("l2_mm") is not None:
         lines.append(f"- final L2 to the goal: **{metrics['l2_mm']:.3f} mm** (true pressure centroids)")
     elif metrics.get("l2_missing") or not record.goal_truth:

@@ -29,7 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio.errors import ConfigError, TactileStudioError
+from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import Rig, open_rig
+from tactile_studio.rig.base import lift_after_failure
 from tactile_studio.rig.guard import FALLBACK_MAX_FEED_MM_MIN, GuardedStage
 from tactile_studio.studio.motion import HardwareLock, Jog, MotionWorker
 
@@ -67,6 +69,8 @@ class StudioState(MotionWorker):
         self.start_mm = rig.start_mm
         self.native_size: tuple[int, int] = tuple(rig.sensor.native_size)  # type: ignore[assignment]
         self.workspace = Path(workspace)
+        check_directory_path(self.workspace, option="--workspace", what="the studio's workspace folder "
+                             "(it is created if missing)")
         for sub in ("goals", "datasets", "models", "runs"):
             folder = self.workspace / sub
             if folder.exists() and not folder.is_dir():
@@ -238,6 +242,14 @@ class StudioState(MotionWorker):
         """Whether the rig has a load cell (the contact test and the guard use force, else the image)."""
         rig = self._rig
         return rig.force_n() is not None if rig is not None else self.is_simulated
+
+    def lift_clear(self) -> bool:
+        """After a job failed: lift the sensor straight up, clear of the object, unless the stage
+        is stopped (locked after a STOP or an alarm: it stays put) or lost; True if it lifted."""
+        rig = self._rig
+        if rig is None:
+            return False
+        return lift_after_failure(rig.stage, None if rig.start_mm is None else rig.start_mm[2]) is not None
 
     def emergency_stop(self) -> None:
         """STOP: halt the stage now, drop queued moves, cancel the running job.
