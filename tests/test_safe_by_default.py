@@ -16,6 +16,7 @@ import torch
 from tactile_studio.control import ControlStep
 from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.control.records import read_run, write_run
+from tactile_studio.data.episodes import read_meta
 from tactile_studio.errors import ConfigError, ContactLimitError, RecordingError
 from tactile_studio.model.checkpoint import export_model, load_predictor, save_checkpoint
 from tactile_studio.rig import open_rig
@@ -45,13 +46,23 @@ class FailsAt:
 
 
 def test_a_minimal_rig_file_guards_a_descent_into_the_object(tmp_path, device):  # noqa: F811
+    # No [guard] table; the simulated gel follows the fake board, its start 8.5 mm above the ball's top.
     path = write(tmp_path, f'task = "ball"\n[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
-                           '[sensor]\nkind = "sim"\n')
+                           '[sensor]\nkind = "sim"\noffset_mm = [0.0, 0.0, 8.5]\n')
     with open_rig(path) as rig:
         assert isinstance(rig.stage, GuardedStage) and rig.warnings == []
-        with pytest.raises(ContactLimitError, match="deviation"):
-            rig.stage.move_to(-30.0, -30.0, -19.9)
-        assert rig.stage.position_mm[2] > -19.0  # stopped at the contact, far above the target
+        with pytest.raises(ContactLimitError, match="contact guard: (force|image deviation)"):
+            rig.stage.move_to(0.0, 0.0, -19.9)
+        assert -19.0 < rig.stage.position_mm[2] < -3.0  # stopped in the ball, far above the target
+        assert rig.sensor.force_n() <= 6.0  # the default force limit where a force is known
+
+
+def test_collection_on_a_simulated_rig_file_without_a_guard_table(tmp_path):
+    from tactile_studio.data.collect import CollectConfig, collect
+
+    path = write(tmp_path, 'task = "die"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n')
+    collect(path, tmp_path / "d", CollectConfig(episodes=3))  # the rig's guard and the protocol's as one
+    assert read_meta(tmp_path / "d").episodes == 3
 
 
 def test_a_rig_file_that_turns_the_guard_off_says_so(tmp_path, device):  # noqa: F811

@@ -37,7 +37,7 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import Limits
 from tactile_studio.rig.camera import CameraConfig
 from tactile_studio.rig.grbl import MAX_BAUD, GrblConfig
-from tactile_studio.rig.guard_config import GuardConfig
+from tactile_studio.rig.guard_config import GuardConfig, default_guard
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 from tactile_studio.tasks import TASK_NAMES as TASKS
 
@@ -324,9 +324,9 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
             raise ConfigError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
         stage = _parse_stage(data["stage"])
         sensor = _parse_sensor(data["sensor"])
-        guard = _parse_guard(data["guard"]) if "guard" in data else GuardConfig()  # on unless turned off
         reset = _parse_reset(data["reset"], stage) if "reset" in data else None
-        simulated = isinstance(stage, SimStageConfig) or isinstance(sensor, SimSensorConfig)
+        simulated = isinstance(stage, SimStageConfig) or isinstance(sensor, SimSensorConfig)  # a force is known
+        guard = _parse_guard(data["guard"]) if "guard" in data else default_guard(measures_force=simulated)
         if simulated and task is None:
             raise ConfigError(f"task is required when a part is 'sim': one of {', '.join(TASKS)}")
         level = data.get("level", DEFAULT_LEVEL)

@@ -26,10 +26,7 @@ import numpy as np
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import Rig
 from tactile_studio.rig.guard import GuardedStage
-from tactile_studio.rig.guard_config import GuardConfig, deviation
-
-DEFAULT_MAX_FORCE_N = 6.0  # the protocols' force limit (CollectConfig, RunConfig)
-DEFAULT_MAX_DEVIATION = 120.0  # their image limit (levels), for rigs without a load cell
+from tactile_studio.rig.guard_config import DEFAULT_MAX_DEVIATION, DEFAULT_MAX_FORCE_N, GuardConfig, deviation
 
 
 @dataclass(frozen=True)
@@ -81,7 +78,10 @@ def guarded_stage(rig: Rig, cfg: ContactProtocol | None = None, *, max_force_n: 
 
     The force limit applies where the rig measures force, the image limit everywhere.
     Sub-steps are derived from the rig's gel stiffness where it knows it (the simulator:
-    a quarter of the force limit per sub-step), else the guard's default sub-step.
+    a quarter of the force limit per sub-step), else the guard's default sub-step. Where the
+    rig's stage is already guarded (a rig.toml's ``[guard]``, on by default) the two become one
+    guard with the stricter limit of each, so the protocol's own handling of the limit (press
+    less deep, carry on sideways) still runs and the rig's limits still hold.
 
     Args:
         rig: any rig.
@@ -93,10 +93,26 @@ def guarded_stage(rig: Rig, cfg: ContactProtocol | None = None, *, max_force_n: 
         max_force_n = cfg.max_force_n if cfg is not None else DEFAULT_MAX_FORCE_N
     if max_deviation is None:
         max_deviation = cfg.max_deviation if cfg is not None else DEFAULT_MAX_DEVIATION
-    has_force = rig.force_n() is not None
-    guard = GuardConfig(max_deviation=max_deviation, max_force_n=max_force_n if has_force else None,
+    stage, force_n = rig.stage, (rig.force_n if rig.force_n() is not None else None)
+    guard = GuardConfig(max_deviation=max_deviation, max_force_n=max_force_n if force_n is not None else None,
                         gel_stiffness_n_per_mm=rig.gel_stiffness_n_per_mm)
-    return GuardedStage(rig.stage, rig.sensor, guard, force_n=rig.force_n if has_force else None)
+    if isinstance(stage, GuardedStage):  # the rig's own guard (rig.toml): one guard, the stricter limits of both
+        guard, force_n = _stricter(guard, stage.config, force_n or stage.force_n), force_n or stage.force_n
+        stage = stage.stage
+    return GuardedStage(stage, rig.sensor, guard, force_n=force_n)
+
+
+def _stricter(protocol: GuardConfig, own: GuardConfig, force_n) -> GuardConfig:
+    """The protocol's guard within the rig's own (``[guard]`` in rig.toml): the lower of each limit,
+    the rig's sub-step and measure settings, the force limit wherever a force is known."""
+    force_limits = [v for v in (protocol.max_force_n, own.max_force_n) if v is not None]
+    if force_n is not None and not force_limits:
+        force_limits = [DEFAULT_MAX_FORCE_N]
+    return GuardConfig(max_deviation=min(protocol.max_deviation, own.max_deviation),
+                       max_force_n=min(force_limits) if force_n is not None else None, step_mm=own.step_mm,
+                       gel_stiffness_n_per_mm=own.gel_stiffness_n_per_mm or protocol.gel_stiffness_n_per_mm,
+                       force_step_fraction=own.force_step_fraction, release_fraction=own.release_fraction,
+                       percentile=own.percentile)
 
 
 def in_contact(rig: Rig, background: np.ndarray, cfg: ContactProtocol, frame: np.ndarray | None = None) -> bool:

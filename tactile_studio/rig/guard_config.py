@@ -28,6 +28,10 @@ def _positive(name: str, value, *, upper: float = math.inf, none_ok: bool = Fals
         raise ConfigError(f"GuardConfig.{name} must be {bound}{' or None' if none_ok else ''}, got {value!r}")
 
 
+DEFAULT_MAX_FORCE_N = 6.0  # the protocols' force limit (CollectConfig, RunConfig), where a force is known
+DEFAULT_MAX_DEVIATION = 120.0  # their image limit (levels)
+
+
 @dataclass(frozen=True)
 class GuardConfig:
     """When to stop pressing, and how finely to check."""
@@ -85,3 +89,13 @@ def deviation(frame: np.ndarray, background: np.ndarray, *, percentile: float = 
     b = to_model_image(background).astype(np.float32)
     change = np.abs(a - b).max(axis=2)  # (48, 64)
     return float(np.percentile(change, percentile))
+
+
+def default_guard(*, measures_force: bool) -> GuardConfig:
+    """The guard of a rig.toml without a ``[guard]`` table. Where a force is known (a simulated
+    part) the protocols' own limits (6 N, image 120), so the rig's guard never refuses what
+    collection and runs are built to do; on a camera alone the image limit 60 that
+    docs/real-rig.md says to calibrate."""
+    if measures_force:
+        return GuardConfig(max_deviation=DEFAULT_MAX_DEVIATION, max_force_n=DEFAULT_MAX_FORCE_N)
+    return GuardConfig()

@@ -61,7 +61,9 @@ class SimFollowerSensor:
         return self.sim_rig.sensor.background()
 
     def force_n(self) -> float:
-        """The simulated contact force at the followed position (N)."""
+        """The simulated contact force at the followed position (N): the simulated stage follows
+        first, so the guard's check after a move or a back-off never reads a stale force."""
+        self.follow()
         return _sim_force(self.sim_rig)()
 
     def close(self) -> None:

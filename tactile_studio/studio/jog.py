@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tactile_studio.rig.contact import DEFAULT_MAX_FORCE_N
+from tactile_studio.rig.guard_config import DEFAULT_MAX_FORCE_N
 from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
 from tactile_studio.studio.state import Sample, StudioState
 

@@ -135,6 +135,7 @@ class SimRig(Rig):
         super().__init__(stage, sensor, spec=sim_spec(world.task.name, level), task=world.task.name,
                          start_mm=world.task.start_mm)
         self.world = world
+        self.sim_stage = stage  # the simulated stage itself: rig.stage may be wrapped (a rig.toml's guard)
         self.level = level
         self.effects = effects
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -164,7 +165,7 @@ class SimRig(Rig):
                 so a sequence of resets is reproducible from the rig's seed.
         """
         rng = self._rng if seed is None else np.random.default_rng(seed)
-        stage: SimStage = self.stage  # type: ignore[assignment]
+        stage = self.sim_stage
         stage.unlock()
         here = stage.position_mm
         lift_z = max(here[2], self.world.task.start_mm[2])
@@ -183,7 +184,7 @@ class SimRig(Rig):
 
         Stops at the bottom of the travel if nothing is touched.
         """
-        stage: SimStage = self.stage  # type: ignore[assignment]
+        stage = self.sim_stage
         while self.force_n() < contact_n:
             here = stage.position_mm
             if here[2] - step_mm < stage.limits.z_mm[0]:
@@ -198,14 +199,14 @@ class SimRig(Rig):
         :meth:`set_sim_state` puts back, here or on a twin opened with the same task and level
         (the oracle planner rolls candidate plans out on a twin). The noise draws are not part
         of it: a twin's frames differ from this rig's by the sensor's noise."""
-        stage: SimStage = self.stage  # type: ignore[assignment]
+        stage = self.sim_stage
         sensor: SimSensor = self.sensor  # type: ignore[assignment]
         return self.world.save_state(), stage.save_state(), sensor.save_state()
 
     def set_sim_state(self, state: tuple) -> None:
         world, stage_state, sensor_state = state
         self.world.load_state(world)
-        self.stage.load_state(stage_state)  # type: ignore[attr-defined]
+        self.sim_stage.load_state(stage_state)
         self.sensor.load_state(sensor_state)  # type: ignore[attr-defined]
 
     def ground_truth(self) -> GroundTruth:
