@@ -34,7 +34,7 @@ from tactile_studio.control.episode import RunConfig
 from tactile_studio.control.registry import ALL_CONTROLLERS, CONTROLLERS, load_model, planning_threads
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import atomic_write_bytes, read_json_object
-from tactile_studio.provenance import cpu, describe, versions
+from tactile_studio.provenance import describe, environment
 from tactile_studio.rig import sim_spec
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
 from tactile_studio.tasks import task_spec
@@ -371,7 +371,7 @@ def write_report(out: Path, plan: Plan, state: dict) -> None:
     walls["all"] = {s: sum(w[s] or 0.0 for w in walls.values()) for s in (*STAGE_NAMES, "total")}
     keys = ("median_l2_mm", "p90_l2_mm", "median_mse", "success_rate", "successes")
     p = state["plan"]
-    report = {"plan": p, "versions": versions(), "cpu": cpu(), "runs": state.get("runs", []), "wall_s": walls,
+    report = {"plan": p, **environment(), "runs": state.get("runs", []), "wall_s": walls,
               "table1": {r["task"]: {n: {k: c.get(k) for k in keys} for n, c in r["controllers"].items()} for r in results},
               "paper": {r["task"]: r["paper"] for r in results},
               "models": {t: {k: e.get(k) for k in ("steps", "val_loss", "ratio_last_step")} for t, e in evals.items()}}
@@ -394,7 +394,7 @@ def write_report(out: Path, plan: Plan, state: dict) -> None:
     md += ["", "## Wall time", "", "| task | collect | train | bench | total |", "|---|---|---|---|---|"]
     md += [f"| {t} | " + " | ".join(_secs(w[s]) for s in (*STAGE_NAMES, "total")) + " |" for t, w in walls.items()]
     md += ["", f"A stage resumed after a kill counts every attempt (a killed one up to {SAVE_EVERY_S:g} s short).",
-           "", "## Versions and commands", "", describe({"versions": report["versions"], "cpu": report["cpu"]}), ""]
+           "", "## Versions and commands", "", describe(report), ""]
     md += [f"- `{r['command']}` (started {r['started']}, workers {r['workers']}, torch threads "
            f"{r['threads'] or 'default'})" for r in report["runs"]]
     text, blob = "\n".join(md) + "\n", json.dumps(report, indent=2).encode()

@@ -197,20 +197,6 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
     """
     cfg = config or RunConfig()
     session = RigSession(rig, cfg, cancel=cancel)
-    try:
-        session.start(rng)
-    except _Cancelled:
-        session.lift_after_stop()
-        raise RunCancelled("cancelled before the run started") from None
-    except StageAlarmError as exc:
-        if session.stage.state != "locked" and not (cancel is not None and cancel.is_set()):
-            session.lift_after_stop()
-            raise
-        raise RunCancelled(f"stopped before the run started: {exc}") from None
-    except Exception:
-        session.lift_after_stop()  # a failed press: lift before reporting (never after a STOP)
-        raise
-    controller.reset(goal, session.background)
     frames, natives, positions, truths, forces = [], [], [], [], []
     executed_all, commanded_all, answers = [], [], []
 
@@ -226,11 +212,18 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         forces.append(np.nan if force is None else force)
         return frame
 
-    t_start = time.perf_counter()
     try:
+        session.start(rng)
+        controller.reset(goal, session.background)
+        t_start = time.perf_counter()
         frame = observe()
-    except Exception:
+    except Exception as exc:  # before the first step: nothing to record; lift first (never after a STOP)
+        if isinstance(exc, StageAlarmError) and (session.stage.state == "locked"
+                                                 or (cancel is not None and cancel.is_set())):
+            raise RunCancelled(f"stopped before the run started: {exc}") from None
         session.lift_after_stop()
+        if isinstance(exc, _Cancelled):
+            raise RunCancelled("cancelled before the run started") from None
         raise
     executed, cancelled, stopped, failed = None, False, None, None
     for step in range(cfg.steps):

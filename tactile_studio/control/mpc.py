@@ -249,8 +249,8 @@ class TactileMPC:
                                            init_mean=init)
         if best["plan"] is None:  # no sample had a finite cost: NaN weights, or a model that diverged
             raise RecordingError("the model's predictions are not finite (NaN or infinite costs for every "
-                             f"one of {result.evaluations} plans): its weights are broken; retrain it or "
-                             "choose another --model")
+                                 f"one of {result.evaluations} plans): its weights are broken; retrain it or "
+                                 "choose another --model")
         cem_cost = float(result.best_cost)
         if self.config.refine_steps:
             self._refine(state, result.top[: self.config.refine_top], bound, best)

@@ -93,23 +93,22 @@ def guarded_stage(rig: Rig, cfg: ContactProtocol | None = None, *, max_force_n: 
         max_force_n = cfg.max_force_n if cfg is not None else DEFAULT_MAX_FORCE_N
     if max_deviation is None:
         max_deviation = cfg.max_deviation if cfg is not None else DEFAULT_MAX_DEVIATION
-    stage, force_n = rig.stage, (rig.force_n if rig.force_n() is not None else None)
+    stage = rig.stage
+    own = stage.config if isinstance(stage, GuardedStage) else None  # the rig's own guard (rig.toml)
+    force_n = rig.force_n if rig.force_n() is not None else (stage.force_n if own is not None else None)
     guard = GuardConfig(max_deviation=max_deviation, max_force_n=max_force_n if force_n is not None else None,
                         gel_stiffness_n_per_mm=rig.gel_stiffness_n_per_mm)
-    if isinstance(stage, GuardedStage):  # the rig's own guard (rig.toml): one guard, the stricter limits of both
-        guard, force_n = _stricter(guard, stage.config, force_n or stage.force_n), force_n or stage.force_n
-        stage = stage.stage
+    if own is not None:  # one guard, the stricter limits of both
+        guard, stage = _stricter(guard, own), stage.stage
     return GuardedStage(stage, rig.sensor, guard, force_n=force_n)
 
 
-def _stricter(protocol: GuardConfig, own: GuardConfig, force_n) -> GuardConfig:
-    """The protocol's guard within the rig's own (``[guard]`` in rig.toml): the lower of each limit,
-    the rig's sub-step and measure settings, the force limit wherever a force is known."""
-    force_limits = [v for v in (protocol.max_force_n, own.max_force_n) if v is not None]
-    if force_n is not None and not force_limits:
-        force_limits = [DEFAULT_MAX_FORCE_N]
+def _stricter(protocol: GuardConfig, own: GuardConfig) -> GuardConfig:
+    """The protocol's guard within the rig's own (``[guard]`` in rig.toml): the lower of each limit
+    (the protocol has a force limit wherever a force is known), the rig's sub-step and measure."""
+    forces = [v for v in (protocol.max_force_n, own.max_force_n) if v is not None]
     return GuardConfig(max_deviation=min(protocol.max_deviation, own.max_deviation),
-                       max_force_n=min(force_limits) if force_n is not None else None, step_mm=own.step_mm,
+                       max_force_n=min(forces) if protocol.max_force_n is not None else None, step_mm=own.step_mm,
                        gel_stiffness_n_per_mm=own.gel_stiffness_n_per_mm or protocol.gel_stiffness_n_per_mm,
                        force_step_fraction=own.force_step_fraction, release_fraction=own.release_fraction,
                        percentile=own.percentile)
