@@ -62,6 +62,12 @@ class TaskSpec:
         centroid: the baseline's tuning per simulator level (``bench``, ``ideal``).
         goal_repositions: per level, how many lift-reposition-press cycles a benchmark goal may
             take (the stick on the bench: a deflection in a new direction needs a lift).
+        action_z_mm: the +- bound of one action in z, mm, in data collection and in every run:
+            the paper's 6 mm where the task needs a lift (the stick, whose deflection in a new
+            direction takes one; the die, pressed again on another part of a face); the ball's
+            0.5 (the paper's ball runs moved 0-0.4 mm in z).
+        ceiling_mm: how far above first contact the finger may go, mm: a lift clears the object
+            (the stick's cap rises by at most 0.7 mm as its springs centre it), and no further.
         view: the 3D view's look.
         recipe: how its bundled bench-level model was trained (``tactile-studio reproduce`` trains so).
     """
@@ -78,6 +84,8 @@ class TaskSpec:
     view: ViewLook
     goal_repositions: dict[str, tuple[int, int]] = field(default_factory=dict)
     recipe: TrainRecipe = TrainRecipe("fast", 4000, 1500)
+    action_z_mm: float = 0.5
+    ceiling_mm: float = 0.5
 
     def tuning(self, level: str) -> CentroidTuning:
         """The centroid baseline's settings on ``level``."""
@@ -102,12 +110,14 @@ TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (
         name="stick", label="analog stick: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 5.31, "centroid": 8.86},
         centroid={"ideal": CentroidTuning(-1, 0.5, -0.5), "bench": CentroidTuning(-1, 0.5, -0.25)},
-        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1)}),
+        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1)},
+        action_z_mm=6.0, ceiling_mm=2.0),
     TaskSpec(
         name="die", label="die: success", episode_actions=18, context=3, sequence=18, horizon=18,
         metric="face", paper={"mpc": 0.866, "centroid": 0.466},
         centroid={"ideal": CentroidTuning(-1, 0.5, -0.25), "bench": CentroidTuning(-1, 2.0, -0.25)},
-        view=ViewLook("die", (235, 235, 225)), recipe=TrainRecipe("fast", 2500, 1000)),
+        view=ViewLook("die", (235, 235, 225)), recipe=TrainRecipe("fast", 2500, 1000),
+        action_z_mm=6.0, ceiling_mm=2.0),
 )}
 TASK_NAMES: tuple[str, ...] = tuple(TASKS)
 

@@ -1,5 +1,6 @@
 """Autonomous collection on the simulated rig: protocol, determinism, kill -9 and resume."""
 
+import json
 import os
 import signal
 import subprocess
@@ -11,8 +12,9 @@ import numpy as np
 import pytest
 
 from tactile_studio.data.collect import CollectConfig, collect
-from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_episode
+from tactile_studio.data.episodes import EpisodeStore, contact_report, episode_indices, leaves_and_returns, read_episode
 from tactile_studio.errors import ConfigError, RecordingError
+from tactile_studio.tasks import task_spec
 
 
 def arrays_of(root):
@@ -40,10 +42,13 @@ def test_protocol_on_each_task(tmp_path, task, steps):
         assert ep.images.shape == (steps + 1, 48, 64, 3)
         # Each random action is held for action_repeat steps (unless the travel box clipped it).
         assert np.all(np.abs(ep.actions[:, :2]) <= 6.0 + 1e-5)
-        # z keeps to the +-0.5 mm bound, except where the guard lifted off a die tipping into
-        # the gel (and the depth band then brought the sensor back): never more than the gel's travel.
-        z_bound = 3.0 if task == "die" else 0.5
-        assert np.all(np.abs(ep.actions[:, 2]) <= z_bound + 1e-5)
+        # z keeps to the task's bound (the guard's back-off adds at most the gel's travel), and
+        # to the window: never above the ceiling over first contact (the first frame is pressed
+        # 0.3-1.0 mm past it), never below its floor.
+        spec, window = task_spec(task), cfg.for_task(task)
+        assert np.all(np.abs(ep.actions[:, 2]) <= spec.action_z_mm + 3.0 + 1e-5)
+        assert np.all(ep.positions[:, 2] <= ep.positions[0, 2] + cfg.press_depth_mm[1] + window.ceiling_mm + 1e-4)
+        assert np.all(ep.positions[:, 2] >= ep.positions[0, 2] + cfg.press_depth_mm[0] - window.max_depth_mm - 1e-4)
         assert np.all(ep.optional["force"] <= cfg.max_force_n + 1e-5)
         assert np.allclose(np.diff(ep.positions, axis=0), ep.actions, atol=0.05)
         # Every saved image is from a contact state where the protocol says so, and the
@@ -56,11 +61,30 @@ def test_protocol_on_each_task(tmp_path, task, steps):
         assert np.all(np.diff(ep.timestamps) > 0)
 
 
-def test_ball_and_stick_stay_in_contact_throughout(tmp_path):
-    for task in ("ball", "stick"):
-        collect(f"sim:{task}:ideal", tmp_path / task, CollectConfig(episodes=3, seed=0))
-        for ep in arrays_of(tmp_path / task).values():
-            assert ep["contact"].all(), task
+def test_stick_episodes_lift_off_and_press_again(tmp_path):
+    # The paper's random moves on three axes leave the stick and come back; a lift reads no force.
+    collect("sim:stick", tmp_path, CollectConfig(episodes=6, seed=0))
+    report = contact_report(tmp_path)
+    assert report.episodes == 6 and report.lost_and_regained >= 3, report
+    assert 0.2 < report.frames_in_contact < 0.9, report
+    for ep in arrays_of(tmp_path).values():
+        assert np.all(ep["force"][~ep["contact"]] < 0.05)
+
+
+def test_leaves_and_returns_reads_the_contact_flags():
+    assert leaves_and_returns(np.array([1, 1, 1], bool)) == (False, False)
+    assert leaves_and_returns(np.array([1, 0, 0], bool)) == (True, False)
+    assert leaves_and_returns(np.array([0, 1, 0, 1], bool)) == (True, True)
+    assert leaves_and_returns(np.array([0, 0], bool)) == (False, False)
+
+
+def test_a_dataset_from_before_lift_off_is_not_resumed_with_the_new_window(tmp_path):
+    collect("sim:ball", tmp_path, CollectConfig(episodes=1, seed=0))
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    del meta["z_window_mm"]  # as the depth band's datasets were written
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ConfigError, match="collected before lift-off"):
+        collect("sim:ball", tmp_path, CollectConfig(episodes=2, seed=0), resume=True)
 
 
 def test_same_seed_same_dataset_whatever_the_workers(tmp_path):

@@ -93,8 +93,9 @@ def test_a_controller_that_raises_mid_run_lifts_the_sensor_and_keeps_the_steps(t
 
 
 def test_a_port_lost_mid_run_keeps_the_steps_so_far(tmp_path, device):  # noqa: F811
+    # the simulated sensor starts 8.5 mm over the bowl as ever, 3 mm below the top of the travel: room for the ceiling
     path = write(tmp_path, f'task = "ball"\n[stage]\nkind = "grbl"\nport = "{device.port}"\n{FAST_STAGE}'
-                           'start_mm = [0.0, 0.0, 0.0]\n[sensor]\nkind = "sim"\noffset_mm = [0.0, 0.0, 8.5]\n')
+                           'start_mm = [0.0, 0.0, -3.0]\n[sensor]\nkind = "sim"\noffset_mm = [0.0, 0.0, 11.5]\n')
     with open_rig(path) as rig:
         goal = rig.sensor.read()
         record = run_episode(rig, FailsAt(4, hook=device.unplug), goal, config=RunConfig(steps=10),

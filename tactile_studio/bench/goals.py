@@ -29,6 +29,7 @@ class GoalConfig:
 
     moves: tuple[int, int] = (2, 4)  # random in-contact moves, inclusive range
     move_xy_mm: float = 4.0  # +- per move in x and y (the data allow 6; shorter keeps the contact in view)
+    move_z_mm: float = 0.5  # +- per move in z: a goal's moves stay pressed (its lifts are the repositions below)
     edge_margin_mm: float = 3.0  # the goal's contact centroid stays this far inside the field of view
     field_half_mm: tuple[float, float] = (16.0, 12.0)  # half the gel's field of view (x, y), sim sensor
     attempts: int = 200  # the bench die turns a face in about one short goal of ten (ideal: most)
@@ -66,8 +67,7 @@ def make_goal(rig: Rig, rng: np.random.Generator, *, goal_cfg: GoalConfig | None
                 session.reposition(rng.uniform(-gc.reposition_xy_mm, gc.reposition_xy_mm, size=2), rng)
             for _ in range(int(rng.integers(gc.moves[0], gc.moves[1] + 1))):
                 xy = rng.uniform(-gc.move_xy_mm, gc.move_xy_mm, size=2)
-                session.band.update(rig.force_n(), session.in_contact())
-                session.move(np.array([*xy, rng.uniform(-rc.action_z_mm, rc.action_z_mm)]))
+                session.move(np.array([*xy, rng.uniform(-gc.move_z_mm, gc.move_z_mm)]))
         image, truth = rig.sensor.read(), truth_dict(rig.ground_truth())
         session.lift()
         if _acceptable(truth, start_truth, gc):

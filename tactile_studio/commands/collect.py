@@ -32,7 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "and actions (about 3x slower: 7400 episodes in ~13 s instead of ~5 s)")
     p.add_argument("--steps", type=int, default=None, help="actions per episode (default: 15 ball/stick, 18 die)")
     p.add_argument("--action-xy-mm", type=float, default=6.0, help="random x/y displacement bound per step (mm)")
-    p.add_argument("--action-z-mm", type=float, default=0.5, help="random z displacement bound per step (mm)")
+    p.add_argument("--action-z-mm", type=float, default=None,
+                   help="random z displacement bound per step (mm; default: the task's, 6 for the stick and the die, "
+                   "0.5 for the ball)")
+    p.add_argument("--ceiling-mm", type=float, default=None,
+                   help="how far above first contact the sensor may lift (mm; default: the task's, 2 for the stick and "
+                   "the die, 0.5 for the ball)")
     p.add_argument("--native", action="store_true", help="also save the native frames (about 25x the disk)")
     p.set_defaults(func=run)
 
@@ -47,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--verify checks an existing dataset: use it with --resume")
 
     cfg = CollectConfig(episodes=args.episodes, num_actions=args.steps, action_xy_mm=args.action_xy_mm,
-                        action_z_mm=args.action_z_mm, save_native=args.native, seed=args.seed)
+                        action_z_mm=args.action_z_mm, ceiling_mm=args.ceiling_mm, save_native=args.native,
+                        seed=args.seed)
     cancel = threading.Event()
     bar = tqdm(total=args.episodes, unit="ep", dynamic_ncols=True, file=sys.stdout)
 
@@ -91,4 +97,8 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     print(f"{args.out}: {final.done}/{final.total} episodes; {final.written_now} written in "
           f"{final.elapsed_s:.1f} s ({final.episodes_per_s:.1f} ep/s)")
+    if final.done:
+        from tactile_studio.data.episodes import contact_report
+
+        print(f"contact: {contact_report(args.out).describe()}")
     return 130 if cancel.is_set() else 0

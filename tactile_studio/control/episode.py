@@ -3,9 +3,9 @@
 A run (the authors: 20 steps) starts as data collection does: reset (simulator), go to
 the start pose with a small random offset, press until contact, press a random depth
 further. Each step the controller sees the frame and the action really executed; its
-answer is clipped to the data's action bounds, to the travel box, and to a depth band
-below first contact that follows the object (too much force: up; contact lost: down),
-and sent through the contact guard. These are the same rules as
+answer is clipped to the task's action bounds, to the travel box, and to the z window
+around first contact (a ceiling above it, where the finger is off the object, and a floor below it), and sent
+through the contact guard: a run may lift off and press again. These are the same rules as
 :mod:`tactile_studio.data.collect`: both configs are a
 :class:`~tactile_studio.rig.contact.ContactProtocol`.
 
@@ -30,7 +30,7 @@ from tactile_studio.control import Controller, ControlStep, Observation
 from tactile_studio.control.records import RunRecord, final_metrics, truth_dict
 from tactile_studio.errors import ConfigError, StageAlarmError, TactileStudioError
 from tactile_studio.rig.base import MODEL_SIZE, Rig, lift, lift_after_failure
-from tactile_studio.rig.contact import ContactProtocol, DepthBand, guarded_stage, in_contact, press_to_contact
+from tactile_studio.rig.contact import ContactProtocol, ZWindow, guarded_stage, in_contact, press_to_contact
 from tactile_studio.rig.images import to_model_image
 
 log = logging.getLogger(__name__)
@@ -99,12 +99,14 @@ class RigSession:
     """
 
     def __init__(self, rig: Rig, cfg: RunConfig, *, cancel: threading.Event | None = None):
+        cfg = cfg.for_task(rig.task)
         self.rig, self.cfg = rig, cfg
         self._guarded = guarded_stage(rig, cfg)
+        cfg.check_travel(self._guarded.limits.z_mm)  # a z bound or window the box cannot hold: before anything moves
         self.stage = self._guarded if cancel is None else _CancellableStage(self._guarded, cancel)
         self.background = rig.sensor.background()
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
-        self.band: DepthBand | None = None
+        self.window: ZWindow | None = None
 
     def in_contact(self, frame: np.ndarray | None = None) -> bool:
         return in_contact(self.rig, self.background, self.cfg, frame)
@@ -116,6 +118,7 @@ class RigSession:
             raise StageAlarmError("the stage is stopped: unlock it before starting a run")
         if rig.is_simulated:
             rig.reset(rng)
+        self.window = None
         self.background = rig.sensor.background()
         start = rig.start_mm if rig.start_mm is not None else np.asarray(self.stage.position_mm, dtype=float)
         jitter = rng.uniform(-cfg.start_jitter_mm, cfg.start_jitter_mm, size=2)
@@ -133,22 +136,23 @@ class RigSession:
     def _press(self, rng: np.random.Generator) -> None:
         cfg, limits = self.cfg, self.stage.limits
         z_contact = press_to_contact(self.stage, self.in_contact, cfg)
-        self.band = DepthBand(z_contact, cfg, limits.z_mm, guard=self.stage)
+        if self.window is None:  # the window stays at the run's first contact (a reposition presses again)
+            self.window = ZWindow(z_contact, cfg, limits.z_mm)
         # As data collection presses (data/collect.py), not through move()'s per-step action
         # bound: a press of up to 1 mm clipped to the 0.5 mm z bound started every run shallower
         # than the data the models learned from.
         target = np.asarray(self.stage.position_mm, dtype=float).copy()
-        target[2] = self.band.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
+        target[2] = self.window.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
         self.stage.move_to_holding_depth(*limits.clip(target))
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
 
     def move(self, action_mm) -> np.ndarray:
-        """Clip ``action_mm`` to the bounds, the box and the depth band, move; returns the executed action."""
-        if self.band is None:
+        """Clip ``action_mm`` to the bounds, the box and the z window, move; returns the executed action."""
+        if self.window is None:
             raise ConfigError("start() the session before moving it")
         action = np.clip(np.asarray(action_mm, dtype=float).reshape(3), -self.cfg.bounds_mm, self.cfg.bounds_mm)
         target = self.stage.limits.clip(self.commanded + action)
-        target[2] = np.clip(target[2], self.band.lo, self.band.hi)
+        target[2] = self.window.clip(target[2])
         target = self.stage.move_to_holding_depth(*target)  # the guard may refuse the downward part
         executed = target - self.commanded
         self.commanded = target
@@ -233,7 +237,6 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         try:
             answer = controller.act(Observation(frame=frame, executed_mm=executed, position_mm=positions[-1],
                                                 step=step))
-            session.band.update(rig.force_n(), session.in_contact(frame))
             executed = session.move(answer.action_mm)
             before, frame = frame, observe()
         except _Cancelled:  # cancelled while the controller was deciding: its answer is dropped

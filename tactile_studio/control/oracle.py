@@ -25,6 +25,7 @@ import torch
 
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.base import MODEL_SIZE
+from tactile_studio.rig.contact import ContactProtocol
 from tactile_studio.rig.images import to_model_image
 
 ORACLE_BUDGET = {"samples": 24, "iterations": 2}  # CEM: 48 rollouts a replan (the models: 3 x 100)
@@ -35,13 +36,14 @@ class SimulatorModel:
 
     Args:
         rig: the simulated rig the run drives (read only: its state is snapshotted per replan).
-        bounds_mm: (3,) the action bounds, the data's (+-6, +-6, +-0.5 mm per step).
+        bounds_mm: (3,) the action bounds; None: the task's, as its data are collected
+            (+-6 mm in x and y; in z the task's: 6 for the stick and the die, 0.5 for the ball).
         seed: the twin's seed (its sensor noise).
     """
 
     context_frames = 1  # the simulator's state is the context: the frames are not needed
 
-    def __init__(self, rig, *, bounds_mm=(6.0, 6.0, 0.5), seed: int = 0):
+    def __init__(self, rig, *, bounds_mm=None, seed: int = 0):
         if not getattr(rig, "is_simulated", False) or not hasattr(rig, "sim_state"):
             raise ConfigError(f"the oracle plans with the simulator itself, so it needs a simulated rig "
                               f"(sim:TASK), not {getattr(rig, 'spec', rig)!r}")
@@ -51,6 +53,8 @@ class SimulatorModel:
         self.twin = open_sim_rig(rig.world.task.name, level=rig.level, seed=seed, effects=rig.effects)
         self.task = rig.task
         self.model_size = MODEL_SIZE
+        if bounds_mm is None:
+            bounds_mm = ContactProtocol().for_task(rig.task).bounds_mm
         self.action_bounds_mm = np.asarray(bounds_mm, dtype=float).reshape(3)
         # the data's random actions are uniform within the bounds: their std is bound / sqrt(3)
         self.action_std_mm = self.action_bounds_mm / math.sqrt(3.0)

@@ -2,8 +2,11 @@
 
 Per episode (paper, Sec. IV and appendix): reset the task; go to the start pose above the
 object with a small random offset; press down until contact; take ``num_actions`` steps
-of random displacements, each action held for ``action_repeat`` steps, with an image at
-every step and the contact guard active; lift; save. No rewards, no labels.
+of random displacements (uniform within the task's bounds on all three axes, as the paper's),
+each action held for ``action_repeat`` steps, with an image at every step and the contact
+guard active; lift; save. No rewards, no labels. The z moves keep to a window around first
+contact (:class:`~tactile_studio.rig.contact.ZWindow`): up to a ceiling above it, so an episode
+may leave the object and press again elsewhere, down to a floor below it.
 
 The same :func:`collect` serves the CLI and the studio: it reports through a progress
 callback and stops cleanly when its cancel event is set.
@@ -39,7 +42,7 @@ from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import MODEL_SIZE, Rig, open_rig, to_model_image
 from tactile_studio.rig.base import lift, lift_after_failure
-from tactile_studio.rig.contact import ContactProtocol, DepthBand, guarded_stage, in_contact, press_to_contact
+from tactile_studio.rig.contact import ContactProtocol, ZWindow, guarded_stage, in_contact, press_to_contact
 from tactile_studio.tasks import task_spec
 
 
@@ -66,14 +69,15 @@ class CollectConfig(ContactProtocol):
             raise ConfigError(f"CollectConfig.action_repeat must be an integer from 1 to {MAX_ACTIONS}, "
                               f"got {self.action_repeat!r}")
         for name in ("action_xy_mm", "action_z_mm"):  # what the manifest may hold (read_meta refuses more)
-            if getattr(self, name) > MAX_ACTION_MM:
+            if getattr(self, name) is not None and getattr(self, name) > MAX_ACTION_MM:
                 raise ConfigError(f"CollectConfig.{name} must be at most {MAX_ACTION_MM:g} mm, got {getattr(self, name)!r}")
 
     def for_task(self, task: str | None) -> CollectConfig:
-        """This config with ``num_actions`` filled in from the task."""
-        if self.num_actions is not None:
-            return self
-        return replace(self, num_actions=task_spec(task).episode_actions)
+        """This config with ``num_actions``, the z bound and the ceiling filled in from the task."""
+        cfg = super().for_task(task)
+        if cfg.num_actions is not None:
+            return cfg
+        return replace(cfg, num_actions=task_spec(task).episode_actions)
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,7 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
     cfg = cfg.for_task(rig.task)
     stage = guarded_stage(rig, cfg)
     limits = stage.limits
+    cfg.check_travel(limits.z_mm)  # before anything moves
     (reset or reset_for(rig))(rig, rng)
     background = rig.sensor.background()
     start = rig.start_mm if rig.start_mm is not None else np.asarray(stage.position_mm)
@@ -128,9 +133,9 @@ def _explore(rig, cfg, rng, stage, limits, background, start, cancel) -> Episode
 
     # Press down until contact, then a random depth further.
     z_contact = press_to_contact(stage, lambda: in_contact(rig, background, cfg), cfg, check=check_cancel)
-    band = DepthBand(z_contact, cfg, limits.z_mm, guard=stage)
+    window = ZWindow(z_contact, cfg, limits.z_mm)
     commanded = np.asarray(stage.position_mm, dtype=float).copy()
-    commanded[2] = band.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
+    commanded[2] = window.clip(z_contact - rng.uniform(*cfg.press_depth_mm))
     stage.move_to_holding_depth(*commanded)
     commanded = np.asarray(stage.position_mm, dtype=float)
 
@@ -156,9 +161,8 @@ def _explore(rig, cfg, rng, stage, limits, background, start, cancel) -> Episode
         if t % cfg.action_repeat == 0:
             action = np.array([*rng.uniform(-cfg.action_xy_mm, cfg.action_xy_mm, size=2),
                                rng.uniform(-cfg.action_z_mm, cfg.action_z_mm)])
-        band.update(rig.force_n(), contacts[-1])  # the band follows the object's top
         target = limits.clip(commanded + action)
-        target[2] = band.clip(target[2])
+        target[2] = window.clip(target[2])  # up to the ceiling (off the object), down to the floor
         target = stage.move_to_holding_depth(*target)
         actions.append((target - commanded).astype(np.float32))
         commanded = target
@@ -198,10 +202,16 @@ def _meta_for(rig: Rig, cfg: CollectConfig) -> DatasetMeta:
                        native_size=tuple(rig.sensor.native_size) if cfg.save_native else None,
                        action_repeat=cfg.action_repeat,
                        action_bounds_mm=(cfg.action_xy_mm, cfg.action_xy_mm, cfg.action_z_mm),
-                       num_actions=cfg.num_actions, seed=cfg.seed)
+                       num_actions=cfg.num_actions, seed=cfg.seed, z_window_mm=(-cfg.max_depth_mm, cfg.ceiling_mm))
 
 
 def _check_resumable(existing: DatasetMeta, wanted: DatasetMeta, root: Path) -> None:
+    if existing.z_window_mm != wanted.z_window_mm:
+        old = existing.z_window_mm
+        was = ("a depth band below first contact that never let go of the object (collected before lift-off)"
+               if old is None else f"z from {old[0]:g} to {old[1]:g} mm around first contact")
+        raise ConfigError(f"cannot resume {root}: its episodes kept {was}; this run keeps to {wanted.z_window_mm[0]:g} "
+                          f"to {wanted.z_window_mm[1]:g} mm; collect into a new --out directory")
     for key in ("rig", "task", "image_size", "native_size", "action_repeat", "action_bounds_mm", "num_actions", "seed"):
         a, b = getattr(existing, key), getattr(wanted, key)
         if (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):

@@ -92,7 +92,7 @@ MAX_IMAGE_SIDE = 8192  # px
 MAX_ACTION_MM = 1000.0  # per-step displacement: no stage moves a metre in one step
 MAX_POSITION_MM = 100_000.0
 _META_KEYS = ("format_version", "rig", "task", "image_size", "native_size", "action_repeat", "action_bounds_mm",
-              "num_actions", "seed", "episodes", "extra")
+              "num_actions", "seed", "episodes", "z_window_mm", "extra")
 
 
 @dataclass(frozen=True)
@@ -108,6 +108,9 @@ class DatasetMeta:
     num_actions: int  # T per episode
     seed: int
     episodes: int = 0
+    # (floor, ceiling) of z around first contact, mm (``ZWindow``); None: collected before lift-off,
+    # when a depth band below first contact kept every episode pressed
+    z_window_mm: tuple[float, float] | None = None
     format_version: int = FORMAT_VERSION
     extra: dict = field(default_factory=dict)
     other_keys: dict = field(default_factory=dict)  # keys of a newer writer, kept when rewriting
@@ -118,7 +121,8 @@ class DatasetMeta:
                 "image_size": list(self.image_size),
                 "native_size": None if self.native_size is None else list(self.native_size),
                 "action_repeat": self.action_repeat, "action_bounds_mm": list(self.action_bounds_mm),
-                "num_actions": self.num_actions, "seed": self.seed, "episodes": self.episodes, "extra": self.extra}
+                "num_actions": self.num_actions, "seed": self.seed, "episodes": self.episodes,
+                **({} if self.z_window_mm is None else {"z_window_mm": list(self.z_window_mm)}), "extra": self.extra}
 
     @classmethod
     def from_json(cls, data: dict, source: Path) -> DatasetMeta:
@@ -164,12 +168,18 @@ class DatasetMeta:
             native = None
         if not isinstance(data.get("extra", {}), dict):
             bad("extra", "a JSON object")
+        window = data.get("z_window_mm")
+        if window is not None and not (isinstance(window, list) and len(window) == 2
+                                       and all(_is_number(v) and abs(v) <= MAX_ACTION_MM for v in window)
+                                       and window[0] <= 0 <= window[1]):
+            bad("z_window_mm", "[floor, ceiling] in mm around first contact, floor <= 0 <= ceiling")
         return cls(rig=data["rig"], task=data.get("task"), image_size=size("image_size"), native_size=native,
                    action_repeat=integer("action_repeat", 1, MAX_ACTIONS, "steps each random action is held"),
                    action_bounds_mm=tuple(float(v) for v in bounds),
                    num_actions=integer("num_actions", 1, MAX_ACTIONS, "actions per episode"),
                    seed=integer("seed", 0, None, "the collection seed"),
                    episodes=integer("episodes", 0, None, "episodes written") if "episodes" in data else 0,
+                   z_window_mm=None if window is None else (float(window[0]), float(window[1])),
                    extra=dict(data.get("extra", {})),
                    other_keys={k: v for k, v in data.items() if k not in _META_KEYS})
 
@@ -351,3 +361,52 @@ class EpisodeStore:
 
     def read(self, index: int) -> Episode:
         return read_episode(episode_path(self.root, index), self.meta)
+
+
+def leaves_and_returns(contact: np.ndarray) -> tuple[bool, bool]:
+    """(lost, regained) of one episode's contact flags, (T+1,) bool: it lost contact after having
+    it, and it touched again after losing it (a lift and a press elsewhere, in the paper's data)."""
+    flags = np.asarray(contact, dtype=bool)
+    touched = np.flatnonzero(flags)
+    if touched.size == 0:
+        return False, False
+    lost = np.flatnonzero(~flags[touched[0]:])
+    if lost.size == 0:
+        return False, False
+    return True, bool(flags[touched[0] + lost[0]:].any())
+
+
+@dataclass(frozen=True)
+class ContactReport:
+    """How a dataset's episodes keep, lose and regain contact."""
+
+    episodes: int
+    lost: int  # lost contact at least once after the first touch
+    lost_and_regained: int  # ...and touched again later
+    frames_in_contact: float  # fraction of all frames
+
+    def describe(self) -> str:
+        n = max(self.episodes, 1)
+        return (f"{self.lost_and_regained} of {self.episodes} episodes lift off and press again "
+                f"({100 * self.lost_and_regained / n:.0f} %); {self.lost - self.lost_and_regained} lose contact "
+                f"for good; {100 * self.frames_in_contact:.0f} % of the frames are in contact")
+
+
+def contact_report(root: Path) -> ContactReport:
+    """:class:`ContactReport` of the dataset at ``root`` (reads only each file's contact flags)."""
+    lost = regained = total = touching = 0
+    indices = episode_indices(Path(root))
+    for index in indices:
+        path = episode_path(Path(root), index)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                contact = np.asarray(data["contact"], dtype=bool)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
+            raise RecordingError(f"{path}: unreadable contact flags ({exc.__class__.__name__}: {exc})") from None
+        was_lost, again = leaves_and_returns(contact)
+        lost += was_lost
+        regained += was_lost and again
+        total += contact.size
+        touching += int(contact.sum())
+    return ContactReport(episodes=len(indices), lost=lost, lost_and_regained=regained,
+                         frames_in_contact=touching / total if total else 0.0)

@@ -1,8 +1,9 @@
 """Keeping in contact: the pieces data collection and controller runs share.
 
 The guard for a rig (force where it has a load cell, else image deviation), the contact
-test, pressing down until contact (in steps, or as one slow probing descent), and the
-depth band that follows the object's top.
+test, pressing down until contact (in steps, or as one slow probing descent), and the z
+window around first contact that every action keeps to: up to a ceiling above it (the
+finger may leave the object and press again, as the paper's did), down to a floor below it.
 Both ``data.collect.CollectConfig`` and ``control.episode.RunConfig`` are a
 :class:`ContactProtocol` (the settings, validated once, here), so both protocols behave the
 same way on the same rig.
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,6 +28,7 @@ from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import Rig
 from tactile_studio.rig.guard import GuardedStage
 from tactile_studio.rig.guard_config import DEFAULT_MAX_DEVIATION, DEFAULT_MAX_FORCE_N, GuardConfig, deviation
+from tactile_studio.tasks import task_spec
 
 
 @dataclass(frozen=True)
@@ -38,36 +40,60 @@ class ContactProtocol:
     """
 
     action_xy_mm: float = 6.0  # +- per step in x and y, as in the paper
-    action_z_mm: float = 0.5  # +- per step in z: a smaller range keeps the finger in contact
+    action_z_mm: float | None = None  # +- per step in z; None: the task's (tasks.py: 6 mm where a task needs a lift)
     press_depth_mm: tuple[float, float] = (0.3, 1.0)  # drawn per episode: press past first contact
-    depth_band_mm: tuple[float, float] = (0.15, 1.4)  # z stays this far below first contact
+    max_depth_mm: float = 1.4  # z stays at most this far below first contact (the force limit may stop it sooner)
+    ceiling_mm: float | None = None  # z stays at most this far above first contact; None: the task's
     start_jitter_mm: float = 2.0  # random x/y offset of the start pose
     contact_step_mm: float = 0.2  # descent step while looking for contact
     contact_force_n: float = 0.05  # contact where a load cell reads above this...
     contact_deviation: float = 6.0  # ...or, without one, where the image deviates this much (levels)
     max_force_n: float = DEFAULT_MAX_FORCE_N  # the guard refuses further downward moves above this
-    relief_mm: float = 0.4  # the depth band moves up (too much force) or down (contact lost) by this
     max_deviation: float = DEFAULT_MAX_DEVIATION  # the image-based guard limit (levels), for rigs without force
 
     def __post_init__(self) -> None:
         kind = type(self).__name__
-        for name in ("action_xy_mm", "action_z_mm", "start_jitter_mm", "contact_step_mm",
-                     "contact_force_n", "contact_deviation", "max_force_n", "max_deviation", "relief_mm"):
+        for name in ("action_xy_mm", "action_z_mm", "max_depth_mm", "ceiling_mm", "start_jitter_mm",
+                     "contact_step_mm", "contact_force_n", "contact_deviation", "max_force_n", "max_deviation"):
             v = getattr(self, name)
+            if v is None and name in ("action_z_mm", "ceiling_mm"):
+                continue
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{kind}.{name} must be a finite number >= 0, got {v!r}")
-        for name in ("press_depth_mm", "depth_band_mm"):
-            value = getattr(self, name)
-            try:
-                lo, hi = (float(v) for v in value)
-            except (TypeError, ValueError):
-                raise ConfigError(f"{kind}.{name} must be (low, high) in mm, got {value!r}") from None
-            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
-                raise ConfigError(f"{kind}.{name} must be (low, high) with 0 <= low <= high, got {value!r}")
+        value = self.press_depth_mm
+        try:
+            lo, hi = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{kind}.press_depth_mm must be (low, high) in mm, got {value!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+            raise ConfigError(f"{kind}.press_depth_mm must be (low, high) with 0 <= low <= high, got {value!r}")
+
+    def for_task(self, task: str | None):
+        """This config with the task's z bound and ceiling where they are None (:mod:`tactile_studio.tasks`)."""
+        if self.action_z_mm is not None and self.ceiling_mm is not None:
+            return self
+        spec = task_spec(task)
+        return replace(self, action_z_mm=spec.action_z_mm if self.action_z_mm is None else self.action_z_mm,
+                       ceiling_mm=spec.ceiling_mm if self.ceiling_mm is None else self.ceiling_mm)
+
+    def check_travel(self, z_limits: tuple[float, float]) -> None:
+        """Refuse, before anything moves, a z bound or a window the travel box cannot hold."""
+        span = float(z_limits[1] - z_limits[0])
+        if self.action_z_mm is None or self.ceiling_mm is None:
+            raise ConfigError(f"{type(self).__name__}: resolve the task's z bound and ceiling with for_task() first")
+        if self.action_z_mm > span:
+            raise ConfigError(f"action_z_mm = {self.action_z_mm:g} mm is more than the travel box's whole z range "
+                              f"({z_limits[0]:g} to {z_limits[1]:g} mm, {span:g} mm): lower it or widen the box's z")
+        if self.ceiling_mm + self.max_depth_mm > span:
+            raise ConfigError(f"a ceiling of {self.ceiling_mm:g} mm above first contact and a floor {self.max_depth_mm:g} mm "
+                              f"below it need {self.ceiling_mm + self.max_depth_mm:g} mm of z travel; the box has "
+                              f"{span:g} mm ({z_limits[0]:g} to {z_limits[1]:g}): lower ceiling_mm or widen the box's z")
 
     @property
     def bounds_mm(self) -> np.ndarray:
-        """(3,) the +- bound of one action per axis, mm."""
+        """(3,) the +- bound of one action per axis, mm (after :meth:`for_task`)."""
+        if self.action_z_mm is None:
+            raise ConfigError(f"{type(self).__name__}: resolve the task's z bound with for_task() first")
         return np.array([self.action_xy_mm, self.action_xy_mm, self.action_z_mm])
 
 
@@ -186,37 +212,31 @@ def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, fe
     return float(stage.position_mm[2]) if found else None
 
 
-class DepthBand:
-    """The z range below first contact the sensor keeps to; it follows the object.
-
-    A die tipping onto an edge rises into the gel (too much force: the band moves up); a
-    ball rolling off the bowl's rim drops away (contact lost: the band moves down).
+class ZWindow:
+    """The z range around first contact that every action keeps to: from ``max_depth_mm`` below
+    it (the guard's force limit usually stops a press first) up to ``ceiling_mm`` above it, where
+    the finger is off the object. Nothing keeps the finger pressed: a run or an episode may lift
+    off and press again, as the paper's did, and an object that drops away (a ball rolling off
+    the finger) is lost unless the controller follows it.
 
     Args:
         z_contact_mm: the z of first contact.
-        cfg: the protocol's settings.
+        cfg: the protocol's settings (after :meth:`ContactProtocol.for_task`).
         z_limits: the stage's z travel, mm.
-        guard: the guarded stage the moves go through: when its force limit stopped a
-            move since the last update (it backed off, so the force read after the move
-            is under the limit), that counts as too much force.
+
+    Raises:
+        ConfigError: the ceiling lies above the travel box (a clear error before the first action).
     """
 
-    def __init__(self, z_contact_mm: float, cfg: ContactProtocol, z_limits: tuple[float, float], *,
-                 guard: GuardedStage | None = None):
-        self.cfg, self.z_limits, self.guard = cfg, z_limits, guard
-        self.lo = max(z_limits[0], z_contact_mm - cfg.depth_band_mm[1])
-        self.hi = min(z_limits[1], z_contact_mm - cfg.depth_band_mm[0])
-        self._stops_seen = guard.force_stops if guard is not None else 0
-
-    def update(self, force_n: float | None, touching: bool) -> None:
-        """Shift the band for the newest reading: up if the force was too high, down if contact was lost."""
-        too_high = force_n is not None and force_n > self.cfg.max_force_n
-        if self.guard is not None:
-            too_high = too_high or self.guard.force_stops > self._stops_seen
-            self._stops_seen = self.guard.force_stops
-        shift = self.cfg.relief_mm if too_high else (-self.cfg.relief_mm if not touching else 0.0)
-        self.lo = float(np.clip(self.lo + shift, *self.z_limits))
-        self.hi = float(np.clip(self.hi + shift, self.lo, self.z_limits[1]))
+    def __init__(self, z_contact_mm: float, cfg: ContactProtocol, z_limits: tuple[float, float]):
+        cfg.check_travel(z_limits)
+        self.z_contact = float(z_contact_mm)
+        self.hi = self.z_contact + cfg.ceiling_mm
+        if self.hi > z_limits[1] + 1e-9:
+            raise ConfigError(f"the ceiling, {cfg.ceiling_mm:g} mm above first contact at z={self.z_contact:.2f} mm, "
+                              f"lies above the travel box's top (z={z_limits[1]:g} mm): lower ceiling_mm or raise "
+                              "the box's z limit")
+        self.lo = max(float(z_limits[0]), self.z_contact - cfg.max_depth_mm)
 
     def clip(self, z_mm: float) -> float:
         return float(np.clip(z_mm, self.lo, self.hi))
