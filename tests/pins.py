@@ -4,13 +4,13 @@ rounding passes and a real change fails (tests/test_pins.py).
 What is pinned (tests/golden/pins.json, with the versions and the CPU flags it was recorded
 with, :mod:`tactile_studio.provenance`):
 
-- ``ideal``: the ideal level's first two collection episodes per task, bit for bit (a sha256
-  over every array). This holds only for the same MuJoCo, NumPy and OpenCV on the same
-  instruction set (a new MuJoCo release moved it), so it is checked only there and skipped,
-  naming what differs, elsewhere.
-- ``rig``: the physics at both levels, from the paper's random exploration (collection
-  episodes, seed 0). The ball and the stick: the object's path step by step (the ball's
-  position in mm, its RMS distance from the pin over 8 episodes of 15 steps; the stick's
+- ``ideal``: the ideal level's first two collection episodes per task (:data:`IN_CONTACT`),
+  bit for bit (a sha256 over every array). This holds only for the same MuJoCo, NumPy and
+  OpenCV on the same instruction set (a new MuJoCo release moved it), so it is checked only
+  there and skipped, naming what differs, elsewhere.
+- ``rig``: the physics at both levels, from the paper's random exploration held in contact
+  (collection episodes, seed 0, with :data:`IN_CONTACT`'s z moves). The ball and the stick:
+  the object's path step by step (the ball's position in mm, its RMS distance from the pin over 8 episodes of 15 steps; the stick's
   deflection in degrees at every step of 4 episodes) within a tolerance: perturbations of
   a thousand ulps at every physics step move the ball 0.017 mm RMS (0.05 mm at worst) and
   the stick not at all. The die is chaotic: a 1e-15 relative perturbation moves it 0.05-0.8 mm
@@ -55,16 +55,25 @@ TASKS = ("ball", "stick", "die")
 LEVELS = ("bench", "ideal")
 RIG_EPISODES = {"ball": 8, "stick": 4, "die": 20}
 BENCH_EPISODES = 12
+# The physics probes explore in contact: z moves of +-0.5 mm, never above first contact. The
+# datasets' protocol lifts off (the stick's and the die's +-6 mm, the ball's 0.5 mm ceiling),
+# and what a lift releases is chaotic under float noise: a released ball's roll back in the
+# bowl moved its pinned path 11.7 tolerances, the die's median slide 0.78 of one.
+IN_CONTACT = {"action_z_mm": 0.5, "ceiling_mm": 0.0}
 
 # name -> (tolerance, how it compares): "abs" a per-element absolute bound, "rel" a fraction of
 # the pin, "rms" the root mean square over episodes and steps of the distance between points.
 TOLERANCE = {
-    # float noise: RMS 0.015-0.017 mm (the worst step 0.05 mm); the gel's rolling friction +20 %:
-    # RMS 0.078 mm. (Its sliding friction -20 % or the bowl's +-20 %: 0.025-0.03 mm, hardly more than
-    # noise: a ball that rolls without slipping goes where the geometry sends it.)
-    "ball_path_mm": (0.04, "rms"),
+    # float noise: RMS 0.015-0.017 mm (the worst step 0.05 mm) in the depth band's exploration, 0.022
+    # in IN_CONTACT's (pressed up to first contact, not 0.15 mm past it: lighter presses slip more);
+    # the gel's rolling friction +20 %: RMS 0.078 mm. (Its sliding friction -20 % or the bowl's
+    # +-20 %: 0.025-0.03 mm, hardly more than noise: a ball that rolls without slipping goes where
+    # the geometry sends it.)
+    "ball_path_mm": (0.05, "rms"),
     "stick_path_deg": (0.5, "abs"),  # float noise: 0; the cap's friction 1.2 -> 1.0: 8 degrees
-    "die_turned": (4, "abs"),  # of 20 episodes; float noise: +-2; the mat's friction 0.6 -> 0.5: +6
+    # of 20 episodes; float noise: +-2; the mat's friction 0.6 -> 0.72: +6 (in the depth band's
+    # exploration 0.6 -> 0.5 gave +6; in IN_CONTACT's +4, and 0.72 moves the slide and path pins too)
+    "die_turned": (4, "abs"),
     "die_median_slide_mm": (3.0, "abs"),  # float noise: 1.2 mm; the gel's friction 0.8 -> 0.6: -6.3 mm
     "die_median_path_mm": (0.2, "rel"),  # float noise: 10 %; the mat's friction 0.6 -> 0.7: -31 %
     "bench_mean_l2_mm": (0.15, "rel"),  # float noise: <= 2.4 %; the centroid step x0.8: +46-72 %
@@ -106,7 +115,7 @@ def _episodes(task: str, level: str, n: int, effects=None, save_native: bool = F
     from tactile_studio.data.collect import CollectConfig, collect_episode, episode_rng
 
     with _open(task, level, effects) as rig:
-        cfg = CollectConfig(episodes=n, save_native=save_native)
+        cfg = CollectConfig(episodes=n, save_native=save_native, **IN_CONTACT)
         return [collect_episode(rig, cfg, episode_rng(0, i)) for i in range(n)]
 
 

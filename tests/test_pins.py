@@ -16,7 +16,7 @@ PINNED = pins.load()
 FRICTION_CHANGE = {
     "ball": BenchEffects(ball=BallBench(gel_rolling_arm_m=1.2e-4)),  # 1e-4 -> 1.2e-4 m
     "stick": BenchEffects(stick=StickBench(cap_friction=1.0)),
-    "die": BenchEffects(die=DieBench(table_friction=0.5)),
+    "die": BenchEffects(die=DieBench(table_friction=0.72)),  # the mat 0.6 -> 0.72 (0.5: 18 turned of 20, pin 14 +- 4)
 }
 
 

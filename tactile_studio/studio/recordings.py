@@ -95,7 +95,9 @@ def dataset_summary(root: Path) -> str:
     meta = read_meta(root)
     n = len(episode_indices(root))
     return (f"**{root.name}**: {n} episodes of {meta.num_actions} actions, task {meta.task}, rig {meta.rig}, "
-            f"action bounds {meta.action_bounds_mm} mm, repeat {meta.action_repeat}, seed {meta.seed}")
+            f"action bounds {meta.action_bounds_mm} mm, repeat {meta.action_repeat}, seed {meta.seed}, "
+            + ("z kept in a depth band below first contact (collected before lift-off)" if meta.z_window_mm is None
+               else f"z from {meta.z_window_mm[0]:g} to +{meta.z_window_mm[1]:g} mm around first contact"))
 
 
 def episode_strip(root: Path, index: int, *, scale: int = PANEL_SCALE, cols: int = STRIP_COLS) -> tuple[np.ndarray, str]:
