@@ -67,20 +67,24 @@ def tip(verts, points, areas, pivot: np.ndarray, outward: np.ndarray, *, press_m
     axis = np.cross([0.0, 0.0, 1.0], outward)
     weight = DIE_MASS_KG * 9.81
     worst = {"friction_use": 0.0, "load_n": 0.0, "depth_mm": 0.0, "angle_deg": 0.0}
+    worst["angle_deg"] = None
     for deg in np.arange(0.0, 60.0, 0.5):
         rot = _rotation(axis, math.radians(deg))
         q = (points - pivot) @ rot.T + pivot
         com = (com0 - pivot) @ rot.T + pivot
-        if (com - pivot) @ outward >= 0:  # over the pivot: it falls onto the next face
-            worst["angle_deg"] = float(deg)
-            return worst
         depth = np.clip(q[:, 2] - gel_z, 0.0, None)
         w = k_n_mm3 * depth * areas  # N per sample
         load = float(w.sum())
         if load <= 0:
+            if (com - pivot) @ outward >= 0:  # out of the gel, its weight beyond the pivot: it falls over
+                worst["angle_deg"] = float(deg)
+                return worst
             continue
         lever = (q - pivot) @ (-outward)  # horizontal, behind the pivot
         resisting = float((w * lever).sum() + weight * ((com - pivot) @ (-outward)))
+        if resisting <= 0:  # the gel's load and the weight both act beyond the pivot: it goes over
+            worst["angle_deg"] = float(deg)
+            return worst
         height = float((w * q[:, 2]).sum() / load)
         drag = resisting / height
         use = max(drag / (MU_MAT * (load + weight)), drag / (MU_GEL * load))
