@@ -406,6 +406,30 @@ def test_manual_jogs_down_stop_at_the_force_limit(tmp_path, task):
         state.close()
 
 
+def test_manual_jogs_lift_off_the_stick_move_and_press_again(tmp_path):
+    rig = open_rig("sim:stick")
+    state = StudioState(rig, tmp_path)
+    try:
+        def jog(dx, dy, dz):
+            state.post_move_by((dx, dy, dz))
+            state._moves.join()
+            return rig.force_n(), rig.ground_truth()
+
+        force = 0.0
+        while force < 0.5:  # down onto the cap in 0.2 mm taps
+            force, _ = jog(0.0, 0.0, -0.2)
+        force, _ = jog(2.0, 0.0, 0.0)  # drag: the stick leans
+        assert 0.05 < force <= 6.0
+        force, truth = jog(0.0, 0.0, 3.0)  # lift: off the cap, no imprint, its springs centre it
+        assert force < 0.02 and truth.contact_centroid_mm is None
+        assert np.linalg.norm(truth.stick_deflection_deg) < 1.0
+        jog(-4.0, 0.0, 0.0)
+        forces = [jog(0.0, 0.0, -1.0)[0] for _ in range(5)]  # press again, 5 mm down: the guard holds
+        assert max(forces) <= 6.0 + 1e-3 and forces[-1] > 0.05, forces
+    finally:
+        state.close()
+
+
 # -- host and port ------------------------------------------------------------------------------------
 def test_host_warning():
     assert host_warning("127.0.0.1") is None and host_warning("localhost") is None and host_warning("::1") is None
