@@ -91,6 +91,8 @@ MAX_ACTIONS = 10_000  # actions per episode (the paper: 15-18)
 MAX_IMAGE_SIDE = 8192  # px
 MAX_ACTION_MM = 1000.0  # per-step displacement: no stage moves a metre in one step
 MAX_POSITION_MM = 100_000.0
+# what numpy raises on a truncated, corrupt or incomplete .npz
+_UNREADABLE = (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error)
 _META_KEYS = ("format_version", "rig", "task", "image_size", "native_size", "action_repeat", "action_bounds_mm",
               "num_actions", "seed", "episodes", "z_window_mm", "extra")
 
@@ -297,7 +299,7 @@ def read_episode(path: Path, meta: DatasetMeta | None = None) -> Episode:
             arrays = {name: data[name] for name in data.files}
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such episode file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
+    except _UNREADABLE as exc:
         raise RecordingError(f"{path}: unreadable or truncated episode file ({exc.__class__.__name__}: {exc})") from None
     validate_episode(arrays, meta, str(path))
     required = {name: arrays.pop(name) for name in REQUIRED}
@@ -340,7 +342,7 @@ def check_episode_file(path: Path, meta: DatasetMeta | None = None, *, full: boo
                         layout[name] = (arr.shape, arr.dtype)
     except FileNotFoundError:
         raise RecordingError(f"{path}: no such episode file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
+    except _UNREADABLE as exc:
         raise RecordingError(f"{path}: unreadable or truncated episode file ({exc.__class__.__name__}: {exc})") from None
     _check_layout(layout, meta, str(path))
     _check_values(arrays, str(path))
@@ -401,7 +403,7 @@ def contact_report(root: Path) -> ContactReport:
         try:
             with np.load(path, allow_pickle=False) as data:
                 contact = np.asarray(data["contact"], dtype=bool)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError, zlib.error) as exc:
+        except _UNREADABLE as exc:
             raise RecordingError(f"{path}: unreadable contact flags ({exc.__class__.__name__}: {exc})") from None
         was_lost, again = leaves_and_returns(contact)
         lost += was_lost

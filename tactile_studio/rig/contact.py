@@ -221,7 +221,8 @@ class ZWindow:
 
     Args:
         z_contact_mm: the z of first contact.
-        cfg: the protocol's settings (after :meth:`ContactProtocol.for_task`).
+        cfg: the protocol's settings (after :meth:`ContactProtocol.for_task`; its
+            :meth:`~ContactProtocol.check_travel` ran before the first move).
         z_limits: the stage's z travel, mm.
 
     Raises:
@@ -229,14 +230,13 @@ class ZWindow:
     """
 
     def __init__(self, z_contact_mm: float, cfg: ContactProtocol, z_limits: tuple[float, float]):
-        cfg.check_travel(z_limits)
-        self.z_contact = float(z_contact_mm)
-        self.hi = self.z_contact + cfg.ceiling_mm
+        z_contact = float(z_contact_mm)
+        self.hi = z_contact + cfg.ceiling_mm
         if self.hi > z_limits[1] + 1e-9:
-            raise ConfigError(f"the ceiling, {cfg.ceiling_mm:g} mm above first contact at z={self.z_contact:.2f} mm, "
+            raise ConfigError(f"the ceiling, {cfg.ceiling_mm:g} mm above first contact at z={z_contact:.2f} mm, "
                               f"lies above the travel box's top (z={z_limits[1]:g} mm): lower ceiling_mm or raise "
                               "the box's z limit")
-        self.lo = max(float(z_limits[0]), self.z_contact - cfg.max_depth_mm)
+        self.lo = max(float(z_limits[0]), z_contact - cfg.max_depth_mm)
 
     def clip(self, z_mm: float) -> float:
         return float(np.clip(z_mm, self.lo, self.hi))
