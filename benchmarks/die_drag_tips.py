@@ -29,6 +29,7 @@ from tactile_studio.control.episode import RunConfig
 from tactile_studio.provenance import describe
 from tactile_studio.rig import open_rig, sim_spec
 from tactile_studio.rig.contact import guarded_stage, in_contact, press_to_contact
+from tactile_studio.rig.sim.bench import LEVELS
 
 
 def drag(rig, direction_deg: float, *, press_mm: float, drag_mm: float, step_mm: float, seed: int) -> dict:
@@ -40,14 +41,15 @@ def drag(rig, direction_deg: float, *, press_mm: float, drag_mm: float, step_mm:
     start = rig.ground_truth()
     z_contact = press_to_contact(stage, lambda: in_contact(rig, background, cfg), cfg)
     here = np.asarray(stage.position_mm, dtype=float)
-    stage.move_to_holding_depth(here[0], here[1], z_contact - press_mm)
+    held = stage.move_to_holding_depth(here[0], here[1], z_contact - press_mm)  # where the guard let it go
     pressed = rig.ground_truth()
     unit = np.array([math.cos(math.radians(direction_deg)), math.sin(math.radians(direction_deg)), 0.0])
     peak_force, peak_rise, moved = rig.force_n(), 0.0, 0.0
     while moved < drag_mm - 1e-9:
         step = min(step_mm, drag_mm - moved)
-        target = stage.limits.clip(np.asarray(stage.position_mm, dtype=float) + step * unit)
-        stage.move_to_holding_depth(*target)
+        # from where the stage was sent, not its read-back (which the load lifts by microns a move)
+        target = stage.limits.clip(np.asarray(held, dtype=float) + step * unit)
+        held = stage.move_to_holding_depth(*target)
         moved += step
         truth = rig.ground_truth()
         peak_force = max(peak_force, rig.force_n())
@@ -61,7 +63,7 @@ def drag(rig, direction_deg: float, *, press_mm: float, drag_mm: float, step_mm:
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--level", default="bench", choices=("bench", "ideal"))
+    p.add_argument("--level", default="bench", choices=LEVELS)
     p.add_argument("--press", type=float, default=1.0, help="mm past first contact")
     p.add_argument("--drag", type=float, default=6.0, help="mm sideways")
     p.add_argument("--seed", type=int, default=0)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from tactile_studio.errors import RigSpecError
 
-LEVELS = ("bench", "ideal")
+LEVELS = ("bench", "ideal", "yielding")
 DEFAULT_LEVEL = "bench"
 
 
@@ -94,6 +94,23 @@ class GelBench:
     shear_modulus_mpa: float = 0.1
     thickness_mm: float = 2.0
     max_shear_mm: float = 1.0  # the surface cannot shear further than about half its thickness
+    # Whether the layer yields: a compliant, conforming layer (gel_bed.py) instead of a rigid
+    # plate on the gel's spring. Off on the bench level until its datasets and bundled models
+    # are collected and trained again on it; the ``yielding`` level switches it on.
+    yields: bool = False
+    # The layer yields (gel_bed.py): an elastic foundation of K = E / h = 3 G / h, sampled by
+    # tiles (their pitch is the object's: SimTask.gel_tile_pitch_mm).
+    # The backing's mount and load cell, in series with the layer: stiff enough that the layer
+    # carries the compliance (a die face pressed flat: 5.8 N/mm of layer, 50 of mount), and a
+    # mass that keeps that spring stable at the physics' 2 ms step. Numerical, not sourced: a
+    # real load cell is stiffer still.
+    mount_stiffness_n_per_mm: float = 50.0
+    mount_mass_kg: float = 0.5
+
+    @property
+    def foundation_modulus_n_mm3(self) -> float:
+        """The elastic foundation's modulus K = E / h, E = 3 G (incompressible), N/mm^3."""
+        return 3.0 * self.shear_modulus_mpa / self.thickness_mm
 
 
 @dataclass(frozen=True)
@@ -163,5 +180,9 @@ class BenchEffects:
 
 
 def effects_for(level: str) -> BenchEffects | None:
-    """The effects of a level: all of them for ``bench``, None for ``ideal``."""
-    return BenchEffects() if check_level(level) == "bench" else None
+    """The effects of a level: all of them for ``bench`` and ``yielding`` (its gel yields),
+    None for ``ideal``."""
+    level = check_level(level)
+    if level == "ideal":
+        return None
+    return BenchEffects(gel=GelBench(yields=level == "yielding"))

@@ -9,7 +9,7 @@ import numpy as np
 
 from tactile_studio.rig.base import GroundTruth, Rig
 from tactile_studio.rig.factory import sim_spec
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, check_level
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, BenchEffects, check_level, effects_for
 from tactile_studio.rig.sim.gel_bench import GelSurface
 from tactile_studio.rig.sim.optics import GelOptics, OpticsConfig
 from tactile_studio.rig.sim.stage import SimStage
@@ -248,12 +248,12 @@ def open_sim_rig(
     physics: PhysicsConfig | None = None,
     effects: BenchEffects | None = None,
 ) -> SimRig:
-    """Build the simulated rig of a task at a level (``bench`` or ``ideal``), reset to its start state.
+    """Build the simulated rig of a task at a level (``bench``, ``yielding`` or ``ideal``), reset to its start state.
 
     ``effects``: on the bench level, which effects act and their parameters (default: all,
     as :mod:`tactile_studio.rig.sim.bench` gives them); ignored on the ideal level.
     """
-    effects = (effects or BenchEffects()) if check_level(level) == "bench" else None
+    effects = (effects or effects_for(level)) if check_level(level) != "ideal" else None
 
     def part(name: str):
         return None if effects is None else effects.part(name)

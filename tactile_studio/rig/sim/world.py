@@ -25,6 +25,7 @@ import numpy as np
 
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.sim.bench import GelBench
+from tactile_studio.rig.sim.gel_bed import TileBed, bed_xml
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, SimTask
 
 MM = 1e-3  # metres per millimetre
@@ -63,9 +64,17 @@ class PhysicsConfig:
             raise ConfigError(f"PhysicsConfig.settle_s must be >= 0, got {self.settle_s!r}")
 
 
-def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float]) -> str:
+def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float], gel: GelBench | None) -> str:
+    """The world's MJCF. A yielding ``gel`` (``GelBench.yields``): a tile bed on the pad, the pad's
+    spring its stiff mount (gel_bed.py); else the pad itself is the gel's surface, its spring the gel."""
     pad_mass = cfg.pad_mass_kg
     k = cfg.gel_stiffness_n_per_mm * 1000.0
+    pad_z, tiles, pairs = 0.002, "", ""
+    if gel is not None and gel.yields:
+        pad_mass, k = gel.mount_mass_kg, gel.mount_stiffness_n_per_mm * 1000.0
+        pad_z = gel.thickness_mm * MM + 0.002  # the backing, behind the layer
+        tiles, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, task.gel_geoms,
+                               task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim)
     damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
     kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
     hx, hy = (v * MM for v in pad_half_mm)
@@ -87,12 +96,12 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
       <body name="pad" pos="0 0 0" gravcomp="1">
         <joint name="gel" type="slide" axis="0 0 1" stiffness="{k}" damping="{damping}"
                range="-0.0002 {cfg.gel_travel_mm * MM}" {GEL_STOP}/>
-        <geom name="pad" type="box" size="{hx} {hy} 0.002" pos="0 0 0.002" mass="{pad_mass}"
+        <geom name="pad" type="box" size="{hx} {hy} 0.002" pos="0 0 {pad_z}" mass="{pad_mass}"
               friction="{cfg.gel_friction} 0.005 0.0001" contype="2" conaffinity="2"
-              {STIFF_CONTACT}/>
+              {STIFF_CONTACT}/>{tiles}
       </body>
     </body>
-  </worldbody>
+  </worldbody>{pairs}
   <actuator>
     <position name="servo_x" joint="stage_x" kp="{cfg.carriage_kp_n_per_m}" kv="{kv}"/>
     <position name="servo_y" joint="stage_y" kp="{cfg.carriage_kp_n_per_m}" kv="{kv}"/>
@@ -142,7 +151,8 @@ class SimWorld:
             pad_half_mm: half the gel's size in x and y; the simulated rig makes it the
                 camera's field of view, so every contact is seen.
             gel: the bench level's viscoelastic gel (a standard linear solid: part of the
-                stiffness relaxes); None: a purely elastic gel (the ideal level).
+                stiffness relaxes; where it ``yields``, a bed of tiles on a stiff mount that
+                relax each, gel_bed.py); None: a purely elastic gel (the ideal level).
             history_s: keep this many seconds of past states for :meth:`snapshot_at` (a
                 camera's latency); 0: none.
             hold_dwell_s: after a move is halted, the physics runs on this long with the
@@ -150,7 +160,12 @@ class SimWorld:
         """
         self.task = task
         self.config = config or PhysicsConfig()
-        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm))
+        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
+        self.bed: TileBed | None = None
+        if gel is not None and gel.yields:  # one contact per tile: its force is the foundation's, K x area x depth
+            self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
+            self.bed = TileBed(self.model, gel, pad_half_mm, task.gel_tile_pitch_mm, task.object_body)
+            gel = None  # the tiles relax; the pad's spring is the stiff mount
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         jnt = self.model.joint
@@ -160,7 +175,7 @@ class SimWorld:
         self._gel_vadr = jnt("gel").dofadr[0]
         self._gel_id = jnt("gel").id
         self._pad_geom = self.model.geom("pad").id
-        self._gel_k = self.config.gel_stiffness_n_per_mm * 1000.0
+        self._gel_k = float(self.model.jnt_stiffness[self._gel_id])
         self._gel_stop_m = self.config.gel_travel_mm * MM
         # Standard linear solid: force = k q - f k s, where the dashpot's displacement s
         # follows q with the relaxation time; applied as the gel joint's spring reference.
@@ -185,8 +200,12 @@ class SimWorld:
         return self.data.qpos[self._stage_qadr] / MM
 
     def gel_compression_mm(self) -> float:
-        """How far the gel is pushed in at its deepest point, mm (0 without contact)."""
-        return max(0.0, float(self.data.qpos[self._gel_qadr]) / MM)
+        """How far the gel is pushed in at its deepest point, mm (0 without contact); with a
+        yielding gel, its deepest tile's depth plus the mount's give."""
+        pad = max(0.0, float(self.data.qpos[self._gel_qadr]) / MM)
+        if self.bed is None:
+            return pad
+        return pad + float(np.max(self.bed.depths_mm(self.data) + self.bed.relaxed_depth_mm(), initial=0.0))
 
     def force_n(self) -> float:
         """Total normal force on the gel (the simulated load cell), N.
@@ -209,6 +228,8 @@ class SimWorld:
         with self.lock:
             mujoco.mj_resetData(self.model, self.data)
             self._set_dashpot(0.0)
+            if self.bed is not None:
+                self.bed.reset(self.model)
             if self._history is not None:
                 self._history.clear()
         self.teleport_carriage(self.task.start_mm)
@@ -305,23 +326,30 @@ class SimWorld:
             q = float(self.data.qpos[self._gel_qadr])
             alpha = 1.0 - math.exp(-n_steps * self.config.timestep_s / self._relax_s)
             self._set_dashpot(self._dashpot_m + (q - self._dashpot_m) * alpha)
+        if self.bed is not None:
+            d, here = self.data, self.carriage_mm()
+            self.bed.update(self.model, d, lambda grid, lower: self.task.bed_field_mm(
+                d.qpos, here - np.array([0.0, 0.0, lower]), grid), n_steps * self.config.timestep_s)
         if self._history is not None:
             self._history.append((float(self.data.time), self.data.qpos.copy(), self.carriage_mm()))
 
     def save_state(self) -> tuple:
         """Everything the world's future depends on: MuJoCo's integration state (time, qpos,
-        qvel, controls, warm start), the gel's dashpot and the state history. For :meth:`load_state`."""
+        qvel, controls, warm start), the gel's dashpots and the state history. For :meth:`load_state`."""
         with self.lock:
             spec = mujoco.mjtState.mjSTATE_INTEGRATION
             mj = np.empty(mujoco.mj_stateSize(self.model, spec))
             mujoco.mj_getState(self.model, self.data, mj, spec)
             history = None if self._history is None else [(t, q.copy(), c.copy()) for t, q, c in self._history]
-            return mj, self._dashpot_m, history
+            bed = None if self.bed is None else self.bed.save_state()
+            return mj, self._dashpot_m, history, bed
 
     def load_state(self, state: tuple) -> None:
         """Put the world in a :meth:`save_state` taken from this world or a twin of the same task and level."""
-        mj, dashpot_m, history = state
+        mj, dashpot_m, history, bed = state
         with self.lock:
+            if self.bed is not None:
+                self.bed.load_state(self.model, bed)
             mujoco.mj_setState(self.model, self.data, mj, mujoco.mjtState.mjSTATE_INTEGRATION)
             mujoco.mj_forward(self.model, self.data)
             self._set_dashpot(dashpot_m)

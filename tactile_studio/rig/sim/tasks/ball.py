@@ -38,6 +38,8 @@ class BallTask(SimTask):
 
     def __init__(self, bench: BallBench | None = None):
         self.bench = bench
+        if bench is not None:
+            self.gel_friction, self.gel_condim = (bench.gel_friction, 0.005, bench.gel_rolling_arm_m), 6
 
     def assets_xml(self) -> str:
         n = self.bowl_cells

@@ -76,6 +76,13 @@ class SimTask(ABC):
     table_friction: float = 0.8
     option_xml: str = ""  # extra attributes of MJCF <option>
     table_contact_xml: str = STIFF_CONTACT  # the table geom's contact attributes besides friction
+    # The friction (slide, torsion, roll) and condim of the object's contacts with a yielding gel
+    # (its tile bed pairs each tile with the object's geoms explicitly); None: the pad's friction.
+    gel_friction: tuple[float, float, float] | None = None
+    gel_condim: int = 3
+    # A yielding gel's tiles: a third or less of the object's contact across (a ball's 4 mm, a
+    # stick's bumps); a die's faces, 9.5 mm a side, take 3 mm (half the contacts to collide).
+    gel_tile_pitch_mm: float = 2.0
     start_mm: tuple[float, float, float]  # a safe pose just above the object
     limits: Limits
 
@@ -86,6 +93,16 @@ class SimTask(ABC):
     @abstractmethod
     def bodies_xml(self) -> str:
         """MJCF ``<worldbody>`` content: the object and its support."""
+
+    @property
+    def object_body(self) -> str:
+        """The MJCF body that touches the gel (named as the task)."""
+        return self.name
+
+    @property
+    def gel_geoms(self) -> tuple[str, ...]:
+        """The MJCF geoms of the object that touch the gel (one, named as the task)."""
+        return (self.name,)
 
     @abstractmethod
     def bind(self, model, data) -> None:
@@ -99,6 +116,12 @@ class SimTask(ABC):
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         """(H, W) float32 gel indentation: how far the object's top surface rises above the
         undeformed gel surface at each pixel, mm (0 where it does not reach)."""
+
+    def bed_field_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
+        """The indentation a yielding gel's physics pushes back against (gel_bed.py): by
+        default :meth:`indentation_mm`, the optics' own; a task may drop detail the load does
+        not need (a die's engraved numerals) where drawing it is slow."""
+        return self.indentation_mm(qpos, carriage_mm, grid)
 
     @abstractmethod
     def object_pose(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -65,6 +65,7 @@ class DieTask(SimTask):
     reset_yaw_deg = 10.0
     reset_shift_mm = 1.0
     table_friction = 0.9
+    gel_tile_pitch_mm = 3.0
     start_mm = (0.0, 0.0, 16.0)
     limits = Limits(x_mm=(-14.0, 14.0), y_mm=(-14.0, 14.0), z_mm=(11.5, 40.0))
 
@@ -76,6 +77,7 @@ class DieTask(SimTask):
             self.table_friction = bench.table_friction
             # priorities: the die's friction for die-gel contacts, the table's for die-table ones
             self._geom_xml = f'friction="{bench.gel_friction} 0.005 0.0001" priority="1" {STIFF_CONTACT}'
+            self.gel_friction = (bench.gel_friction, 0.005, 0.0001)
             self.table_contact_xml = f'priority="2" {STIFF_CONTACT}'
         mesh = trimesh.creation.icosahedron()
         self.vertices_mm = np.asarray(mesh.vertices) * self.circumradius_mm  # (12, 3)
@@ -192,6 +194,27 @@ class DieTask(SimTask):
             np.maximum(region, depth.astype(np.float32), out=region)
         np.maximum(out, 0.0, out=out)
         return out
+
+
+    def bed_field_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
+        """The die's penetration of the gel without its engraving (0.35 mm numerals), for the
+        yielding gel's physics: a convex body's top is the lowest of its upward faces' planes,
+        its bottom the highest of its downward ones, and it is there where top >= bottom.
+        Every face at once (the drawing's face-by-face loop with the numerals costs 20x)."""
+        pos, quat = self.object_pose(qpos)
+        rot = quat_to_mat(quat)
+        normals = self.normals @ rot.T  # (20, 3)
+        points = (self.centroids_mm @ rot.T) + pos - carriage_mm  # a point on each face plane
+        x, y = grid.x_mm[None, None, :], grid.y_mm[None, :, None]
+        n = normals[:, :, None, None]
+        up = normals[:, 2] > 1e-9
+        down = normals[:, 2] < -1e-9
+        heights = points[:, 2, None, None] - (n[:, 0] * (x - points[:, 0, None, None])
+                                              + n[:, 1] * (y - points[:, 1, None, None])) / np.where(
+                                                  np.abs(n[:, 2]) > 1e-9, n[:, 2], 1.0)
+        top = heights[up].min(axis=0)
+        bottom = heights[down].max(axis=0)
+        return np.where(top >= bottom, np.maximum(top, 0.0), 0.0).astype(np.float32)
 
 
 def _above_gel(tri: np.ndarray) -> np.ndarray:

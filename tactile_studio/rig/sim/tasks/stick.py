@@ -72,6 +72,14 @@ class StickTask(SimTask):
     def __init__(self, bench: StickBench | None = None):
         self.bench = bench
         self.flat = bench is not None and bench.flat_cap
+        if self.flat:
+            self.gel_friction = (bench.cap_friction, 0.005, 0.0001)
+
+    @property
+    def gel_geoms(self) -> tuple[str, ...]:
+        if self.flat:
+            return tuple(f"bump{i}" for i in range(len(self.bump_centres_mm())))
+        return ("dome",)
 
     def bump_centres_mm(self) -> np.ndarray:
         """(N, 2) cap-local (u, v) of the flat cap's grip bumps: the centre and a ring."""
@@ -164,12 +172,11 @@ class StickTask(SimTask):
         out = self.flat_ridge_height_mm * np.clip(np.cos(2.0 * np.pi * rho / self.flat_ridge_pitch_mm), 0.0, None)
         out -= self.bump_height_mm
         r = self.bump_radius_mm
-        for bu, bv in self.bump_centres_mm():
-            near = np.nonzero((np.abs(u - bu) < r) & (np.abs(v - bv) < r))  # the pixels under this bump
-            if near[0].size:
-                d2 = (u[near] - bu) ** 2 + (v[near] - bv) ** 2
-                out[near] = np.maximum(out[near], np.sqrt(np.maximum(r * r - d2, 0.0)) - r)
-        return out
+        centres = self.bump_centres_mm()
+        # Every bump at once: away from a bump its sphere's height is -r, below the flat top
+        # (-bump_height_mm), so the maximum there is the top's.
+        d2 = (u[None] - centres[:, 0, None, None]) ** 2 + (v[None] - centres[:, 1, None, None]) ** 2
+        return np.maximum(out, (np.sqrt(np.maximum(r * r - d2, 0.0)) - r).max(axis=0))
 
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         out = np.zeros(grid.shape, np.float32)
