@@ -151,8 +151,8 @@ class SimRig(Rig):
 
     @property
     def gel_stiffness_n_per_mm(self) -> float:
-        """The simulated gel's spring rate, N/mm."""
-        return self.world.config.gel_stiffness_n_per_mm
+        """The simulated gel's spring rate, N/mm (a yielding gel's: its stiffest against the object)."""
+        return self.world.gel_stiffness_n_per_mm
 
     def clock_s(self) -> float:
         return self.world.sim_time_s

@@ -199,6 +199,15 @@ class SimWorld:
         """(3,) where the undeformed gel surface is, mm."""
         return self.data.qpos[self._stage_qadr] / MM
 
+    @property
+    def gel_stiffness_n_per_mm(self) -> float:
+        """The gel's spring rate, N/mm: the pad's spring, or a yielding gel's foundation modulus
+        over the most of it the object presses at once (``SimTask.gel_load_area_mm2``)."""
+        if self.bed is None:
+            return self.config.gel_stiffness_n_per_mm
+        return min(self.bed.gel.foundation_modulus_n_mm3 * self.task.gel_load_area_mm2,
+                   self.bed.gel.mount_stiffness_n_per_mm)
+
     def gel_compression_mm(self) -> float:
         """How far the gel is pushed in at its deepest point, mm (0 without contact); with a
         yielding gel, its deepest tile's depth plus the mount's give."""

@@ -11,6 +11,8 @@ fast drag slips, and the ball can get away from under the finger.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from tactile_studio.rig.base import Limits
@@ -40,6 +42,11 @@ class BallTask(SimTask):
         self.bench = bench
         if bench is not None:
             self.gel_friction, self.gel_condim = (bench.gel_friction, 0.005, bench.gel_rolling_arm_m), 6
+
+    @property
+    def gel_load_area_mm2(self) -> float:
+        """The rate of a sphere sunk into a foundation, 2 pi K R d, at the layer's full 2 mm."""
+        return 2.0 * math.pi * self.radius_mm * 2.0
 
     def assets_xml(self) -> str:
         n = self.bowl_cells

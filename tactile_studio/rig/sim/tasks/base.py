@@ -6,6 +6,7 @@ copy of the simulator state (``qpos``) so that rendering needs no lock on the ph
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -83,6 +84,13 @@ class SimTask(ABC):
     # A yielding gel's tiles: a third or less of the object's contact across (a ball's 4 mm, a
     # stick's bumps); a die's faces, 9.5 mm a side, take 3 mm (half the contacts to collide).
     gel_tile_pitch_mm: float = 2.0
+
+    @property
+    def gel_load_area_mm2(self) -> float:
+        """The most of a yielding gel the object presses at once, mm^2: K times it is the
+        stiffest the gel can be against it (the contact guard sizes its sub-steps on that).
+        By default the whole pad; each task gives its own."""
+        return math.inf
     start_mm: tuple[float, float, float]  # a safe pose just above the object
     limits: Limits
 

@@ -99,6 +99,12 @@ class DieTask(SimTask):
         self._half_mm = float(np.linalg.norm(tri[0, 0] - self.centroids_mm[0]))
         self.textures = [_numeral_mask(str(n), self._half_mm, self.numeral_height_mm) for n in self.numbers]
 
+    @property
+    def gel_load_area_mm2(self) -> float:
+        """A face pressed flat (its neighbours slope away at 42 degrees)."""
+        tri = self.vertices_mm[self.faces[0]]
+        return float(np.linalg.norm(np.cross(tri[1] - tri[0], tri[2] - tri[0]))) / 2.0
+
     def assets_xml(self) -> str:
         verts = " ".join(f"{v:.6f}" for v in (self.vertices_mm * MM).ravel())
         faces = " ".join(str(i) for i in self.faces.ravel())

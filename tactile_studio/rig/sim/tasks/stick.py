@@ -92,6 +92,11 @@ class StickTask(SimTask):
         """Height of the cap's rim above the pivot."""
         return self.shaft_mm + 2.0 * self.cap_half_height_mm
 
+    @property
+    def gel_load_area_mm2(self) -> float:
+        """The whole cap pressed flat."""
+        return math.pi * self.cap_radius_mm**2
+
     def assets_xml(self) -> str:
         return ""
 
