@@ -1,4 +1,4 @@
-"""The bench level's yielding gel: an elastic foundation of tiles on the sensor's backing.
+"""The yielding level's gel: an elastic foundation of tiles on the sensor's backing.
 
 A thin elastomer layer bonded to a rigid backing is, to a first approximation, a bed of
 independent springs (Johnson, *Contact Mechanics*, sec. 5.8, the "elastic foundation"): each
@@ -10,8 +10,8 @@ so the surface takes the indenter's shape exactly where it touches: the imprint 
 foundation's deformation, and the physics' load is ``K`` times that same field, summed.
 
 In MuJoCo the bed is a grid of box geoms ("tiles") fixed to the pad, each a soft contact (an
-explicit pair with each of the object's geoms) whose
-stiffness is ``K`` times the tile's area (the impedance held constant, so the force grows
+explicit pair with each of the object's geoms) whose stiffness is ``K`` times the tile's area,
+scaled by how much of the tile the object covers (:class:`TileBed`; the impedance held constant, so the force grows
 linearly with the penetration; the time constant of each contact follows from that stiffness
 and the touching body's inverse mass, ``body_invweight0``). One contact per tile (MuJoCo's
 multi-point convex collision is switched off), so a tile's force is ``K`` x area x its depth. A
@@ -48,13 +48,13 @@ TILE_SOLIMP = f"{TILE_IMPEDANCE} {TILE_IMPEDANCE} 0.001 0.5 2"
 # The friction rows' own reference: twice the physics step (MuJoCo's stable minimum), so that
 # a gripped object turns with the gel instead of the gel creeping over it.
 FRICTION_TIME_CONSTANT_S = 0.004
-# Tiles report objects this close as inactive contacts (MuJoCo detects within margin + gap, and
-# a contact acts within the margin: here 0, no force until they touch),
-# so the bed knows which tiles are about to be pressed: more than a move's travel between two
-# updates of their stiffness (20 mm/s x SHARE_EVERY_S).
+# Tiles report objects this close as inactive contacts (MuJoCo detects within margin + gap, and a
+# contact acts within the margin: here 0, no force until they touch), so the bed knows which tiles
+# are about to be pressed: more than a move's travel between two updates of their stiffness.
 APPROACH_MM = 1.0
-# How often the tiles' stiffness follows the field (sampling it is most of the bed's cost: a
-# die's 0.8 ms); a tile touched with no share of its own yet is set at once.
+# How often, at most, the tiles' stiffness follows the field (sampling it is most of the bed's
+# update); a tile touched with no share of its own yet is set at once. Slower (40 ms) left the
+# stiffness stale during a press: the guard met transients and a stick pressed 0.1 mm short.
 SHARE_EVERY_S = 0.02
 
 
@@ -101,8 +101,8 @@ class TileBed:
     tile were pressed that deep (a die face read 1.3-1.5x, a ball 2-6x the foundation's load).
     Every few physics steps :meth:`update` therefore samples the object's penetration of the
     undeformed surface, the very field the optics draw (``SimTask.bed_field_mm``: the task's
-    ``indentation_mm``, a die's without its numerals' engraving), here at
-    ``SAMPLES`` points per tile side), and sets each touched tile's stiffness so that its force
+    ``indentation_mm``, a die's without its numerals' engraving) at ``SAMPLES`` points per
+    tile side, and sets each touched tile's stiffness so that its force
     is ``K`` times the integral of that field over the tile: the physics' load and the imprint
     come from one height map.
     """
