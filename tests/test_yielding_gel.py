@@ -1,11 +1,13 @@
 """A gel that yields (issue 24, part 2), on the ``yielding`` level, through the public API and
 ``ground_truth()``.
 
-The bench level's gel is a rigid plate on a spring: a die pressed flat under it cannot tilt,
-and its load has nothing to do with the imprint the optics draw. The yielding gel is an elastic
-foundation (K = 3 G / h) of tiles; each test below failed on the bench level's plate (run with
-``LEVEL = "bench"``: the load is 0.45-2.2x K times the imprint's integral, a held press does not
-relax in the load cell's reading... see each test).
+The bench level's gel is a rigid plate on a spring: its load has nothing to do with the imprint
+the optics draw, a pressed die meets a flat plate and a ball a roller's two flat surfaces. The
+yielding gel is an elastic foundation (K = 3 G / h) of tiles (rig/sim/gel_bed.py). Run on the
+bench plate (``LEVEL = "bench"``) the load, die and ball tests fail (load 0.29-2.8 x K times the
+imprint; the die tips in 4 of 8; the ball rolls 1.49 mm); the relaxation and stick tests pass
+there too: they hold what the plate already did and the yielding gel must keep. All pass under
+tests/pins.py's float noise (seeds 0-3).
 """
 
 import math
