@@ -13,6 +13,7 @@ import sys
 
 from tactile_studio import __version__
 from tactile_studio.errors import TactileStudioError
+from tactile_studio.wording import for_cli
 
 COMMANDS = ("studio", "snapshot", "goals", "bench_rig", "stage", "collect", "train", "export_model", "mpc", "bench", "bench_model", "reproduce")
 STUDIO_PREFIX = "studio_"  # the top-level studio options, kept apart from the commands' own --rig
@@ -34,6 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def error_message(exc: TactileStudioError, args: argparse.Namespace) -> str:
+    """What the CLI prints for an error: the driver's "call unlock()" as the shell command that does it."""
+    rig = getattr(args, "rig", None)
+    return f"error: {for_cli(str(exc), rig if isinstance(rig, str) else None)}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -44,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
             return int(studio.run(args, prefix=STUDIO_PREFIX) or 0)
         return int(args.func(args) or 0)
     except TactileStudioError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(error_message(exc, args), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -5,7 +5,8 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "tactile_studio"
 
-# package -> the sibling packages it may import (errors.py, fileio.py, imageio.py, tasks.py and provenance.py are leaves anyone may import)
+# package -> the sibling packages it may import (errors.py, fileio.py, imageio.py, tasks.py, provenance.py and
+# wording.py are leaves anyone may import)
 ALLOWED = {
     "rig": set(),
     "data": {"rig"},
@@ -17,7 +18,7 @@ ALLOWED = {
 }
 
 
-LEAVES = ("errors", "fileio", "imageio", "tasks", "provenance")
+LEAVES = ("errors", "fileio", "imageio", "tasks", "provenance", "wording")
 
 
 def imported_packages(path: Path) -> set[str]:

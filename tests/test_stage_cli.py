@@ -6,6 +6,7 @@ import argparse
 
 import pytest
 
+from tactile_studio.cli import error_message
 from tactile_studio.commands import stage as stage_cmd
 from tactile_studio.errors import TactileStudioError
 from tests.fakes import make_video
@@ -22,7 +23,7 @@ def run(argv: list[str]) -> int:
     try:
         return int(args.func(args) or 0)
     except TactileStudioError as exc:
-        print(f"error: {exc}")
+        print(error_message(exc, args))
         return 2
 
 
@@ -62,6 +63,21 @@ def test_jog_home_stop_unlock(rig_toml, device, capsys):
     assert run(["stage", "--rig", broken, "unlock"]) == 0
     assert "unlocked; state idle" in capsys.readouterr().out
     assert device.realtime.count(ord("!")) == 1
+
+
+def test_a_locked_stage_names_the_command_that_unlocks_it(rig_toml, device, capsys):
+    _, broken = rig_toml
+    device.trigger_alarm(1)
+    assert run(["stage", "--rig", broken, "status"]) == 0
+    out = capsys.readouterr().out
+    assert "state:    locked" in out and f"run `tactile-studio stage --rig {broken} unlock`" in out
+    assert "unlock()" not in out and "home()" not in out
+    with open(broken, "a") as f:
+        f.write("[guard]\nenabled = false\n")
+    assert run(["stage", "--rig", broken, "jog", "-1", "0", "0"]) == 2
+    out = capsys.readouterr().out
+    assert f"run `tactile-studio stage --rig {broken} unlock`" in out and "unlock()" not in out, out
+    assert device.jogs_started == 0
 
 
 def test_jog_outside_the_limits_is_an_error_and_nothing_moves(rig_toml, device, capsys):

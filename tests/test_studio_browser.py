@@ -219,12 +219,10 @@ def test_stop_halts_a_running_job_and_locks_the_stage(studio, page):
     assert studio.state.rig.stage.state == "locked"
     playwright_api.expect(page.locator("p", has_text="Position:").first).to_contain_text("LOCKED", timeout=WAIT_MS)
     assert len(EpisodeStore(studio.state.datasets_dir / "big")) < 500
-    # locked: a jog does nothing until Unlock
+    # locked: the jog buttons are off until Unlock
     page.get_by_role("tab", name="Jog").click()
     x0 = readout(page)[0]
-    page.get_by_role("button", name="-X", exact=True).click()
-    wait_until(studio.state.motion_idle, what="the refused move")
-    assert abs(readout(page)[0] - x0) < 0.01
+    playwright_api.expect(page.get_by_role("button", name="-X", exact=True)).to_be_disabled()
     page.get_by_role("button", name="Unlock").click()
     playwright_api.expect(page.locator("p", has_text="Position:").first).not_to_contain_text("LOCKED",
                                                                                             timeout=WAIT_MS)

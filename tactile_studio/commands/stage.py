@@ -22,6 +22,7 @@ import numpy as np
 
 from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.errors import StageAlarmError
+from tactile_studio.wording import cli_command, for_cli
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +51,7 @@ def _fmt(vec) -> str:
 
 def _print_status(stage, spec: str) -> None:
     limits = stage.limits
+    words = lambda text: for_cli(str(text), spec)  # noqa: E731
     print(f"rig:      {spec}")
     print(f"state:    {stage.state}")
     print(f"position: {_fmt(stage.position_mm)}")
@@ -58,9 +60,9 @@ def _print_status(stage, spec: str) -> None:
     if callable(info):
         facts = info()
         if "position check" in facts:
-            print(f"WARNING: {facts['position check']}")
+            print(f"WARNING: {words(facts['position check'])}")
         for key, value in facts.items():
-            print(f"{key}: {value}")
+            print(f"{key}: {words(value)}")
 
 
 def _open(spec: str, whole_rig: bool):
@@ -126,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
             if stopper.requested:
                 stopper.wait()
                 print(f"stopped by Ctrl-C at {_fmt(stage.position_mm)}; state {stage.state} (run "
-                      f"`tactile-studio stage --rig {args.rig} unlock` to move again)", file=sys.stderr)
+                      f"`{cli_command('unlock', args.rig)}` to move again)", file=sys.stderr)
                 return 130
             print(f"at {_fmt(stage.position_mm)}")
         elif args.action == "home":
@@ -141,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"unlocked; state {stage.state}, at {_fmt(stage.position_mm)}")
         elif args.action == "stop":
             stage.stop()
-            print(f"stopped; state {stage.state} (run `tactile-studio stage --rig {args.rig} unlock` to move again)")
+            print(f"stopped; state {stage.state} (run `{cli_command('unlock', args.rig)}` to move again)")
     finally:
         close()
     return 0

@@ -312,6 +312,19 @@ class GrblStage(GrblRecovery, GrblMoves):
             return "idle"
 
     @property
+    def lock_reason(self) -> str | None:
+        """Why the stage is locked (an alarm's code and meaning, a stop, a reset), None when it is not."""
+        with self._cv:
+            return self._lock_reason
+
+    @property
+    def controller_state(self) -> str | None:
+        """GRBL's own state from its latest report (``Idle``, ``Jog``, ``Run``, ``Hold``, ``Alarm``...), or None."""
+        with self._cv:
+            link = self._link
+            return None if link is None or link.status is None else link.status.state
+
+    @property
     def start_mm(self) -> tuple[float, float, float] | None:
         """The configured start pose above the object, or None."""
         return self.config.start_mm

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.rig.guard_config import DEFAULT_MAX_FORCE_N
+from tactile_studio.studio.machine import MachineState, badge_html
 from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
 from tactile_studio.studio.state import Sample, StudioState
 
@@ -165,7 +166,7 @@ KEYBOARD_JS = """
     const ownKeys = (el) => !!(el && el.closest && (el.isContentEditable || el.closest(
       "input, textarea, select, [role=slider], [role=combobox], [role=listbox], [role=option], [role=menuitem]")));
     const button = (label) => [...document.querySelectorAll("button")].find(
-      (b) => b.textContent.trim() === label && b.getClientRects().length > 0 && !b.disabled);
+      (b) => b.textContent.trim() === label && b.getClientRects().length > 0);
     // viser's button starts its hold messages on pointerdown and stops them on pointerup;
     // the pointer id is made up, so its setPointerCapture fails harmlessly (it catches that).
     const pointer = (b, type) => b.dispatchEvent(new PointerEvent(type, {
@@ -181,6 +182,7 @@ KEYBOARD_JS = """
       if (overScene || inScene(document.activeElement) || ownKeys(e.target)) return;
       const b = button(label);
       if (!b) { say("Keyboard jogging: open the Jog tab (its buttons are not on screen)", false); return; }
+      if (b.disabled) { swallow(e); say("Keyboard jogging is off while the machine is stopped: press Unlock", false); return; }
       swallow(e);
       say("Keyboard jogging is on", true);
       held.set(e.code, b);
@@ -229,6 +231,9 @@ class JogPanel:
         self.presses = PressTracker(self._start_jog, self._step)
         self._readout_text = ""
         self._last_readout_s = 0.0
+        self.machine = MachineState("Idle")
+        self._badge_html = ""
+        self.moving_controls: list = []  # disabled while the machine is stopped (Locked, Alarm, Fault)
 
     def build_stop_bar(self, gui) -> None:
         self.stop = gui.add_button("STOP", color="red", icon="hand-stop",
@@ -236,6 +241,7 @@ class JogPanel:
         self.stop.on_click(lambda _: self.state.emergency_stop())
         self.unlock = gui.add_button("Unlock", icon="lock-open", hint="clear a stop or alarm")
         self.unlock.on_click(lambda _: self.state.post_unlock())
+        self.badge = gui.add_html(badge_html(self.machine, []))
         self.readout = gui.add_markdown(format_position(None, "starting"))
 
     def build(self, gui) -> None:
@@ -251,6 +257,7 @@ class JogPanel:
                 button = gui.add_button(label, hint=f"{what} (key {KEY_NAMES[label]}): tap for a step, hold to jog")
                 button.on_hold(self._hold_callback(label), callback_hz=HOLD_HZ)
                 button.on_click(self._release_callback(label))
+                self.moving_controls.append(button)
         gui.add_html(keyboard_html())
         if state.measures_force():
             self.contact = gui.add_number("Contact force (N)", initial_value=DEFAULT_CONTACT_FORCE_N, min=0.01,
@@ -261,6 +268,7 @@ class JogPanel:
         lower = gui.add_button("Lower until contact", icon="arrow-bar-to-down",
                                hint="move down slowly until the contact test says touching, then stop (STOP halts it)")
         lower.on_click(lambda _: self._lower())
+        self.stopped_note = gui.add_markdown("", visible=False)
         limits = state.limits
         start = state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3))
         self.target = gui.add_vector3("Target (mm)", tuple(float(v) for v in start), min=tuple(limits.lower),
@@ -269,6 +277,7 @@ class JogPanel:
         go.on_click(lambda _: state.post_move_to(self.target.value))
         home = gui.add_button("Home", icon="home", hint="lift to the top, then go above the object's start")
         home.on_click(lambda _: state.post_home())
+        self.moving_controls += [lower, go, home]
         gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step or "
                          "target past the edge stops at the edge. Every manual move stops at the contact guard's "
                          "force limit (or image limit).</small>")
@@ -309,7 +318,23 @@ class JogPanel:
         if now - self._last_readout_s < 0.1:
             return
         self._last_readout_s = now
+        self.show_machine(self.state.machine(sample))
         text = format_position(sample.position_mm, sample.stage_state)
         if text != self._readout_text:
             self._readout_text = text
             self.readout.content = text
+
+    def show_machine(self, machine: MachineState) -> None:
+        """The badge, and the moving controls enabled or disabled to match (only what changed is sent)."""
+        content = badge_html(machine, self.state.stops.entries)
+        if content != self._badge_html:
+            self._badge_html = content
+            self.badge.content = content
+        if machine.stopped != self.machine.stopped or machine.sentence() != self.machine.sentence():
+            for control in self.moving_controls:
+                control.disabled = machine.stopped
+            if hasattr(self, "stopped_note"):  # the Jog tab is built
+                self.stopped_note.content = (f"**Jog and Go to are off**: {machine.sentence()}" if machine.stopped
+                                             else "")
+                self.stopped_note.visible = machine.stopped
+        self.machine = machine

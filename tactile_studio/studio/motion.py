@@ -31,7 +31,15 @@ from tactile_studio.rig.guard import GuardedStage
 
 log = logging.getLogger(__name__)
 
+
+def driver_of(stage):
+    """The driver under any wrappers (the contact guard keeps the stage it guards as ``.stage``)."""
+    while hasattr(stage, "stage"):
+        stage = stage.stage
+    return stage
+
 JOG_OWNER = "jog"
+MOVES = ("move_by", "move_to", "jog", "lower")  # refused while the stage is locked
 MAX_PENDING_MOVES = 3  # clicks beyond this while the stage is busy are dropped, not queued up
 # A continuous jog stops by itself when no "still held" message came for this long: a lost
 # release (a closed tab, a dropped message, a stalled connection) never leaves the stage running.
@@ -209,6 +217,12 @@ class MotionWorker:
                         raise HardwareBusyError(self.why_no_rig())
                     raise DeviceNotConnectedError(self.why_no_rig())
                 stage = rig.stage
+                if kind in MOVES and stage.state == "locked":
+                    # Said before any travel-box check: a locked stage at the edge is locked, not at a limit.
+                    reason = getattr(driver_of(stage), "lock_reason", None) or self._stop_reason or "it was stopped"
+                    self.notify("Locked", f"the stage is locked ({reason}); press Unlock to move again", "warning")
+                    return
+                self._activity = kind
                 if kind == "move_by":
                     here = np.asarray(stage.position_mm, dtype=float)
                     self._clamped_move(rig, here + finite_vector(args, "move"), "step")
@@ -227,10 +241,12 @@ class MotionWorker:
                         log.warning("unlock failed (%s): reopening the rig", exc)
                         self._reconnect(rig)
                         return
+                    self._stop_reason = None
                     self.notify("Unlocked", "the stage accepts moves again", "success")
         except NotImplementedError:
             self.notify("No homing", "this stage has no homing cycle", "warning")
         except StageInterruptedError as exc:  # a hold, a cancel or an alarm ended the move short
+            self._stop_reason = f"a move stopped short ({exc.reason})" if exc.reason else "a move stopped short"
             self.notify("Stopped short", f"{exc}. Press Unlock to move again", "error")
         except TactileStudioError as exc:
             self.notify("Stage", str(exc), "warning")
@@ -238,6 +254,7 @@ class MotionWorker:
             log.exception("stage command %s failed", kind)
             self.notify("Stage error", f"{exc.__class__.__name__}: {exc}", "error")
         finally:
+            self._activity = None
             if kind in ("jog", "lower"):
                 self._jog_done(args[0])
 

@@ -33,7 +33,9 @@ from tactile_studio.fileio import check_directory_path
 from tactile_studio.rig import Rig, open_rig
 from tactile_studio.rig.base import lift_after_failure
 from tactile_studio.rig.guard import FALLBACK_MAX_FEED_MM_MIN, GuardedStage
-from tactile_studio.studio.motion import HardwareLock, Jog, MotionWorker
+from tactile_studio.studio.machine import MachineState, StopHistory, machine_state
+from tactile_studio.studio.motion import HardwareLock, Jog, MotionWorker, driver_of
+from tactile_studio.wording import for_studio
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +52,8 @@ class Sample:
     object_pos_mm: np.ndarray | None = None  # simulator ground truth, for the 3D view only
     object_quat: np.ndarray | None = None  # (4,) w, x, y, z
     time_s: float = 0.0
+    lock_reason: str | None = None  # the driver's reason for a lock (GRBL: the alarm), where it has one
+    controller_state: str | None = None  # the controller's own state word (GRBL's Hold, Alarm...)
 
 
 class StudioState(MotionWorker):
@@ -87,6 +91,10 @@ class StudioState(MotionWorker):
         self._background = rig.sensor.background()
         self._swap = threading.Lock()  # held while reading the rig and while swapping it out
         self._stop_on_return = False
+        self._activity: str | None = None  # the motion worker's running command (the badge's Jog or Run)
+        self._stop_reason: str | None = None  # what stopped the stage, as the studio knows it (STOP, a short move)
+        self._halting = False  # STOP is running
+        self.stops = StopHistory()
         self._listeners: dict[str, list[Callable]] = defaultdict(list)
         self._notify_sink: Callable[[str, str, str], None] | None = None
         self._moves: queue.Queue = queue.Queue()
@@ -130,6 +138,7 @@ class StudioState(MotionWorker):
 
     def notify(self, title: str, body: str, level: str = "info") -> None:
         """Show a notification in every browser (level: info, success, warning, error)."""
+        body = for_studio(body)  # the driver's "call unlock()" is the studio's "press Unlock"
         (log.warning if level in ("warning", "error") else log.info)("%s: %s", title, body)
         if self._notify_sink is not None:
             self._notify_sink(title, body, level)
@@ -169,10 +178,21 @@ class StudioState(MotionWorker):
                 return Sample(None, self._background, None, state, None, time_s=time.monotonic())
             frame = rig.sensor.read()
             truth = rig.ground_truth() if (with_truth and rig.is_simulated) else None
+            driver = driver_of(rig.stage)
             return Sample(frame=frame, background=self._background, position_mm=np.asarray(rig.stage.position_mm),
                           stage_state=rig.stage.state, force_n=rig.force_n(),
                           object_pos_mm=None if truth is None else truth.object_pos_mm,
-                          object_quat=None if truth is None else truth.object_quat, time_s=time.monotonic())
+                          object_quat=None if truth is None else truth.object_quat, time_s=time.monotonic(),
+                          lock_reason=getattr(driver, "lock_reason", None),
+                          controller_state=getattr(driver, "controller_state", None))
+
+    def machine(self, sample: Sample) -> MachineState:
+        """The machine's state for the badge and the controls (and the stop history, which it keeps)."""
+        state = machine_state(sample.stage_state, activity=self._activity, owner=self.hardware.owner,
+                              lock_reason=sample.lock_reason, controller=sample.controller_state,
+                              fault=self._fault, stop_reason=self._stop_reason, halting=self._halting)
+        self.stops.observe(state)
+        return state
 
     @contextlib.contextmanager
     def lend_rig(self) -> Iterator[None]:
@@ -262,12 +282,16 @@ class StudioState(MotionWorker):
         if jog is not None:
             jog.release()  # the stop below halts it; released, it never restarts after Unlock
         rig = self._rig
+        self._stop_reason = f"STOP was pressed at {time.strftime('%H:%M:%S')}"
         if rig is not None:
+            self._halting = True
             try:
                 rig.stage.stop()
             except Exception as exc:
                 log.exception("stop failed")
                 self.notify("STOP failed", f"{exc.__class__.__name__}: {exc}; use the machine's hardware stop", "error")
+            finally:
+                self._halting = False
         elif self._lent:
             self._stop_on_return = True  # the reopened stage comes back locked
         self.cancel_jobs()
