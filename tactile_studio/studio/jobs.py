@@ -25,6 +25,7 @@ from tactile_studio.errors import TactileStudioError
 from tactile_studio.rig import SIM_TASKS, parse_sim_spec, sim_spec
 from tactile_studio.studio.job_runner import JobRunner, JobStatus
 from tactile_studio.studio.state import StudioState
+from tactile_studio.wording import for_studio
 
 TRAIN_CONFIGS = ("fast", "paper")  # the predictors offered (tiny is for tests)
 PLOT_EVERY_S = 0.5  # a live plot is redrawn at most this often (each redraw is a new picture for the browser)
@@ -79,7 +80,7 @@ def status_line(status: JobStatus) -> str:
     if status.running:
         eta = format_eta(status.progress.get("eta_s"))
         return f"**Job:** {status.name}: {status.state}; {text} {eta}".rstrip()
-    tail = f"; {status.error}" if status.error else (f"; {text}" if text else "")
+    tail = f"; {for_studio(status.error)}" if status.error else (f"; {text}" if text else "")
     return f"**Job:** {status.name}: {status.state}{tail}"
 
 
@@ -295,7 +296,7 @@ class JobsPanel:
         elif status.kind == "train":
             verdict = (status.result or {}).get("verdict")
             self.train_md.content = (f"**{status.name}:** {status.state}"
-                                     + (f"; {status.error}" if status.error else "")
+                                     + (f"; {for_studio(status.error)}" if status.error else "")
                                      + (f"  \n**{verdict}**" if verdict else ""))
             self.state.emit("models", status.result)
         elif status.kind in ("mpc", "centroid"):
