@@ -425,10 +425,13 @@ def test_jogs_and_steps_stop_at_the_edge_of_the_travel_box(sim, sim_studio):
     settle(state)
     assert sim.stage.position_mm[1] == pytest.approx(14.0, abs=0.02)
     assert notes[-1][:2] == ("Travel limit", "the step would leave the travel box: stopped at its edge (y 14.000 mm)")
-    state.post_move_to((-20.0, 0.0, 40.0))  # a go-to outside: clamped in x and z
+    here = sim.stage.position_mm.copy()
+    state.post_move_to((-20.0, 0.0, 40.0))  # a go-to outside: refused whole, never clamped
     settle(state)
-    np.testing.assert_allclose(sim.stage.position_mm, [-14.0, 0.0, 30.0], atol=0.03)
-    assert "target would leave" in notes[-1][1] and "x -14.000, z 30.000" in notes[-1][1]
+    np.testing.assert_allclose(sim.stage.position_mm, here, atol=1e-9)
+    assert notes[-1][:2] == ("Target refused", "Go to (-20, 0, 40) mm is outside the travel box: x -20 is below "
+                             "the box's -14; z 40 is above the box's 30 (box x -14..14, y -14..14, z 4.5..30 mm). "
+                             "Nothing moved (GRBL refuses such a target too: error:15)")
 
 
 def test_lower_until_contact_in_the_studio_and_stop_during_it(sim, sim_studio):

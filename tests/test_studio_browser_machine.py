@@ -97,3 +97,31 @@ def test_a_jog_shows_jog_on_the_badge(studio, page):
     wait_until(studio.state.motion_idle, what="the jog to end")
     assert "Jog" in states, states
     playwright_api.expect(badge(page)).to_have_attribute("data-state", "Idle", timeout=WAIT_MS)
+
+
+def target_boxes(page):
+    return page.locator('xpath=//label[normalize-space()="Target (mm)"]/following::input[not(@type="hidden")]')
+
+
+def test_the_go_to_fields_follow_the_stage_while_idle(studio, page):
+    wait_until(studio.state.motion_idle, what="the jog to end")
+    here = [round(float(v), 3) for v in studio.state.rig.stage.position_mm]
+    for i in range(3):  # the jog above moved it: the fields show where it is, not where it started
+        playwright_api.expect(target_boxes(page).nth(i)).to_have_value(f"{here[i]:g}", timeout=WAIT_MS)
+
+
+def test_a_go_to_outside_the_travel_box_is_refused_not_clamped(studio, page):
+    before = studio.state.rig.stage.position_mm.copy()
+    for i, v in enumerate((50, -50, 2)):
+        box = target_boxes(page).nth(i)
+        box.fill(str(v))
+        box.press("Enter")
+    wait_until(lambda: studio.panels["jog"].target.value == (50.0, -50.0, 2.0), what="the typed target")
+    button(page, "Go to").click()
+    playwright_api.expect(page.get_by_text("Go to (50, -50, 2) mm is outside the travel box: x 50 is above the box's 14; "
+                                           "y -50 is below the box's -14; z 2 is below the box's 4.5",
+                                           exact=False)).to_be_visible(timeout=WAIT_MS)
+    wait_until(studio.state.motion_idle, what="the refusal")
+    assert abs(studio.state.rig.stage.position_mm - before).max() < 1e-6  # nothing moved
+    assert studio.panels["jog"].target.value == (50.0, -50.0, 2.0)  # the typed target stays, to correct it
+    playwright_api.expect(badge(page)).to_have_attribute("data-state", "Idle")

@@ -73,6 +73,11 @@ def format_position(position_mm, stage_state: str) -> str:
     return f"**Position:** x {x:.3f} &nbsp; y {y:.3f} &nbsp; z {z:.3f} mm ({state})"
 
 
+def _rounded(position_mm) -> tuple[float, float, float]:
+    """A position for the go-to fields, to the micrometre (no "-0.0")."""
+    return tuple(round(float(v), 3) + 0.0 for v in position_mm)  # type: ignore[return-value]
+
+
 # -- press and release ---------------------------------------------------------------------------
 @dataclass
 class _Press:
@@ -270,17 +275,21 @@ class JogPanel:
         lower.on_click(lambda _: self._lower())
         self.stopped_note = gui.add_markdown("", visible=False)
         limits = state.limits
-        start = state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3))
-        self.target = gui.add_vector3("Target (mm)", tuple(float(v) for v in start), min=tuple(limits.lower),
-                                      max=tuple(limits.upper), step=0.1)
+        here = state.sample().position_mm
+        start = here if here is not None else (state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3)))
+        # No min/max on the fields: the browser would clamp a typed 50 to the edge and the
+        # server would go there; the server refuses a target outside the box instead.
+        self.target = gui.add_vector3("Target (mm)", _rounded(start), step=0.001,
+                                      hint="starts at, and follows while idle, where the stage is")
+        self._target_synced = self.target.value
         go = gui.add_button("Go to", icon="target")
         go.on_click(lambda _: state.post_move_to(self.target.value))
         home = gui.add_button("Home", icon="home", hint="lift to the top, then go above the object's start")
         home.on_click(lambda _: state.post_home())
         self.moving_controls += [lower, go, home]
-        gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step or "
-                         "target past the edge stops at the edge. Every manual move stops at the contact guard's "
-                         "force limit (or image limit).</small>")
+        gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step past "
+                         "the edge stops at the edge; a target outside the box is refused. Every manual move stops "
+                         "at the contact guard's force limit (or image limit).</small>")
 
     # -- GUI callbacks: record and post, never block (they run on viser's event loop) ----------
     def _hold_callback(self, label: str):
@@ -319,10 +328,21 @@ class JogPanel:
             return
         self._last_readout_s = now
         self.show_machine(self.state.machine(sample))
+        self._follow(sample)
         text = format_position(sample.position_mm, sample.stage_state)
         if text != self._readout_text:
             self._readout_text = text
             self.readout.content = text
+
+    def _follow(self, sample: Sample) -> None:
+        """The go-to fields follow the stage while it is idle and has moved since they were last set
+        (a value typed into them stays until the stage moves)."""
+        if not hasattr(self, "target") or sample.position_mm is None or self.machine.name != "Idle":
+            return
+        here = _rounded(sample.position_mm)
+        if here != self._target_synced:
+            self._target_synced = here
+            self.target.value = here
 
     def show_machine(self, machine: MachineState) -> None:
         """The badge, and the moving controls enabled or disabled to match (only what changed is sent)."""

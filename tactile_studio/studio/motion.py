@@ -46,6 +46,22 @@ MAX_PENDING_MOVES = 3  # clicks beyond this while the stage is busy are dropped,
 JOG_DEADMAN_S = 0.5
 
 
+def outside_box(limits, target_mm) -> str:
+    """Which coordinates of ``target_mm`` lie outside ``limits``, in words ("" when it is inside):
+    ``x 50 is above the box's 14; y -50 is below its -14 (box x -14..14, y -14..14, z 4.5..30 mm)``."""
+    out = []
+    for i, axis in enumerate(AXES):
+        lo, hi = getattr(limits, f"{axis}_mm")
+        if target_mm[i] > hi:
+            out.append(f"{axis} {target_mm[i]:g} is above the box's {hi:g}")
+        elif target_mm[i] < lo:
+            out.append(f"{axis} {target_mm[i]:g} is below the box's {lo:g}")
+    if not out:
+        return ""
+    box = ", ".join(f"{a} {getattr(limits, f'{a}_mm')[0]:g}..{getattr(limits, f'{a}_mm')[1]:g}" for a in AXES)
+    return f"{'; '.join(out)} (box {box} mm)"
+
+
 class HardwareBusyError(TactileStudioError, RuntimeError):
     """Someone else (a job, or the jog panel) is driving the stage right now."""
 
@@ -227,7 +243,7 @@ class MotionWorker:
                     here = np.asarray(stage.position_mm, dtype=float)
                     self._clamped_move(rig, here + finite_vector(args, "move"), "step")
                 elif kind == "move_to":
-                    self._clamped_move(rig, finite_vector(args, "target"), "target")
+                    self._go_to(rig, finite_vector(args, "target"))
                 elif kind == "jog":
                     self._run_jog(rig, *args)
                 elif kind == "lower":
@@ -257,6 +273,17 @@ class MotionWorker:
             self._activity = None
             if kind in ("jog", "lower"):
                 self._jog_done(args[0])
+
+    def _go_to(self, rig: Rig, target_mm: np.ndarray) -> None:
+        """Go to: a target outside the travel box is refused whole (GRBL answers such a target with
+        error:15), never clamped, so the machine never goes somewhere nobody typed."""
+        problem = outside_box(rig.stage.limits, target_mm)
+        if problem:
+            shown = ", ".join(f"{v:g}" for v in target_mm)
+            self.notify("Target refused", f"Go to ({shown}) mm is outside the travel box: {problem}. Nothing moved "
+                        "(GRBL refuses such a target too: error:15)", "warning")
+            return
+        self._clamped_move(rig, target_mm, "target")
 
     def _clamped_move(self, rig: Rig, target_mm: np.ndarray, what: str) -> None:
         """A guarded move to ``target_mm``, clamped to the travel box (with a notice), never refused for it."""
