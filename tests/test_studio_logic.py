@@ -76,6 +76,41 @@ def test_goal_store_rename_and_delete(tmp_path):
     assert draw_gallery(store, "ball-left").dtype == np.uint8
 
 
+def test_delete_moves_a_goal_to_the_trash_and_undo_brings_it_back_whole(tmp_path):
+    store = GoalStore(tmp_path)
+    store.save(frame(), name="a")
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("a*")}
+    entry = store.delete("a")
+    assert store.list() == [] and not list(tmp_path.glob("a*"))  # gone from the goals...
+    assert store.trashed() == [entry] and entry.endswith("-a")
+    assert {p.name for p in (store.trash / entry).iterdir()} == set(before)  # ...into the trash, every file
+    assert store.restore(entry).name == "a"
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("a*")} == before  # byte for byte
+    assert store.trashed() == []
+    # a goal of that name made meanwhile: the restore is refused and the deleted one stays in the trash
+    entry = store.delete("a")
+    store.save(frame(1), name="a")
+    with pytest.raises(RecordingError, match="exists again"):
+        store.restore(entry)
+    assert store.trashed() == [entry] and len(list((store.trash / entry).iterdir())) == 3
+    for bad in ("../a", "x", f"{entry}/../.."):
+        with pytest.raises(RecordingError, match="nothing to restore"):
+            store.restore(bad)
+
+
+def test_the_goals_panel_deletes_to_the_trash_with_undo(tmp_path):
+    ws = tmp_path / "ws"
+    GoalStore(ws / "goals").save(frame(), name="x")
+    with Studio(StudioConfig(port=0, workspace=ws)) as studio:
+        panel = studio.panels["goals"]
+        assert not panel.undo.visible
+        panel._delete()
+        assert studio.state.active_goal is None and panel.undo.visible and panel.undo.label == "Undo delete of x"
+        panel._undo_delete()
+        assert studio.state.active_goal == "x" and not panel.undo.visible
+        assert panel.active.options == ("x",)
+
+
 def test_upload_validation(tmp_path):
     with pytest.raises(RecordingError, match="not an image"):
         decode_goal_image(b"hello, I am a text file", "notes.txt", NATIVE)
@@ -85,6 +120,9 @@ def test_upload_validation(tmp_path):
         decode_goal_image(b"", "empty.png", NATIVE)
     same, warnings = decode_goal_image(png_bytes(frame()), "ok.png", NATIVE)
     assert same.shape == (*NATIVE, 3) and warnings == []
+    for h, w in ((8, 8), (47, 64), (48, 63)):  # below the model's 64x48 image: refused, with its size
+        with pytest.raises(RecordingError, match=f"is {w}x{h} px; a goal image must be at least 64x48 px"):
+            decode_goal_image(png_bytes(frame(size=(h, w))), "tiny.png", NATIVE)
     resized, warnings = decode_goal_image(png_bytes(frame(size=(48, 64))), "small.png", NATIVE)
     assert resized.shape == (*NATIVE, 3)
     assert len(warnings) == 1 and "64x48" in warnings[0] and "resized" in warnings[0]

@@ -23,6 +23,8 @@ anything outside the folder. Sidecars that are not JSON objects, whose stem is n
 name, or whose image is missing are skipped and reported (:meth:`GoalStore.scan`). Images go
 through :mod:`tactile_studio.imageio` (checked before decoding; PNGs written atomically).
 :func:`capture_goal` captures from a rig (optionally moving or pressing first): the CLI's capture.
+Delete moves a goal's files to ``goals/.trash/<stamp>-<name>/`` (renames, nothing copied or
+lost); :meth:`GoalStore.restore` moves them back (the studio's Undo).
 """
 
 from __future__ import annotations
@@ -52,6 +54,11 @@ NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 MODEL_SUFFIX = f"_{MODEL_SIZE[0]}x{MODEL_SIZE[1]}"
 MAX_UPLOAD_BYTES = 32 * 1024 * 1024  # a goal is a 240x320 frame; a photo of one is a few MB
 MAX_UPLOAD_PIXELS = 4096 * 4096  # checked from the header before decoding (imageio's cap)
+TRASH_DIR = ".trash"  # inside goals/: hidden, so no listing sees it
+TRASH_ID_RE = re.compile(r"^\d{8}T\d{12}Z-[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+# A goal image smaller than the model's own image (64x48) holds less than the predictor compares:
+# it would be upscaled to the frame and carry no detail. The sensor's frames are 320x240.
+MIN_GOAL_WIDTH, MIN_GOAL_HEIGHT = MODEL_SIZE[1], MODEL_SIZE[0]
 PROBE_FEED_MM_MIN = 120.0  # pressing: the descent to first contact, as the studio's "Lower until contact" (2 mm/s)
 
 
@@ -157,9 +164,14 @@ def decode_goal_image(content: bytes, filename: str, native_size: tuple[int, int
     (:func:`tactile_studio.imageio.decode_image`).
 
     Raises:
-        RecordingError: empty, too large, not an image, grayscale, transparent, or undecodable.
+        RecordingError: empty, too large, smaller than 64x48 px, not an image, grayscale, transparent,
+            or undecodable.
     """
     rgb = imageio.decode_image(content, repr(filename), max_bytes=MAX_UPLOAD_BYTES, max_pixels=MAX_UPLOAD_PIXELS)
+    if rgb.shape[1] < MIN_GOAL_WIDTH or rgb.shape[0] < MIN_GOAL_HEIGHT:
+        raise RecordingError(f"{filename!r} is {rgb.shape[1]}x{rgb.shape[0]} px; a goal image must be at least "
+                             f"{MIN_GOAL_WIDTH}x{MIN_GOAL_HEIGHT} px (the model's image): a smaller one holds less "
+                             "than the model compares")
     warnings = []
     h, w = native_size
     if rgb.shape[:2] != (h, w):
@@ -174,7 +186,7 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 class GoalStore:
-    """The goals folder: save, list, load, rename, delete."""
+    """The goals folder: save, list, load, rename, delete (to the trash) and restore."""
 
     def __init__(self, folder: Path):
         self.folder = Path(folder)
@@ -314,13 +326,59 @@ class GoalStore:
         src[2].unlink()
         return next(g for g in self.list() if g.name == new)
 
-    def delete(self, name: str) -> None:
-        """Remove goal ``name``: only its three files inside the folder."""
+    @property
+    def trash(self) -> Path:
+        """Where deleted goals go: ``goals/.trash/<stamp>-<name>/`` holds one goal's three files."""
+        return self.folder / TRASH_DIR
+
+    def delete(self, name: str) -> str:
+        """Move goal ``name`` to the trash (nothing is lost: :meth:`restore` brings it back); returns
+        the trash entry's id. Only its three files inside the folder move, each by one rename.
+
+        The sidecar moves first, so the goal leaves the listing in one step; an interrupted delete
+        leaves at most a stray image, never half a goal listed.
+        """
         paths = self.paths(name)
         if not paths[2].is_file():
             raise RecordingError(f"no goal named {name!r}")
-        for p in paths:
-            p.unlink(missing_ok=True)
+        stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+        entry = self.trash / f"{stamp}-{paths[2].stem}"
+        entry.mkdir(parents=True)
+        for p in (paths[2], paths[0], paths[1]):
+            if p.exists():
+                p.rename(entry / p.name)
+        return entry.name
+
+    def trashed(self) -> list[str]:
+        """The trash's entries (ids for :meth:`restore`), newest first."""
+        if not self.trash.is_dir():
+            return []
+        return sorted((p.name for p in self.trash.iterdir() if p.is_dir()), reverse=True)
+
+    def restore(self, entry_id: str) -> Goal:
+        """Bring a deleted goal back from the trash under its own name.
+
+        The images move first and the sidecar last, so the goal reappears whole in one step.
+
+        Raises:
+            RecordingError: no such entry, or a goal of that name exists again (the entry stays in the trash).
+        """
+        if not TRASH_ID_RE.match(entry_id or "") or not (self.trash / entry_id).is_dir():
+            raise RecordingError(f"nothing to restore: no deleted goal {entry_id!r} in {self.trash}")
+        entry = self.trash / entry_id
+        name = entry_id.split("-", 1)[1]
+        native, small, sidecar = self.paths(name)
+        if sidecar.exists() or native.exists():
+            raise RecordingError(f"a goal named {name!r} exists again; rename it, then undo the delete "
+                                 f"(the deleted one stays in {entry})")
+        for p in (native, small, sidecar):
+            if (entry / p.name).exists():
+                (entry / p.name).rename(p)
+        entry.rmdir()
+        goal = self.get(name)
+        if goal is None:
+            raise RecordingError(f"the goal {name!r} came back from the trash but cannot be read")
+        return goal
 
 
 def move_for_capture(rig: Rig, at_mm) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""The Goals panel: capture, choose, rename, delete and upload goal images; the goals' gallery.
+"""The Goals panel: capture, choose, rename, delete (to the trash, with Undo) and upload goal images;
+the goals' gallery.
 
 The goals themselves (three files per goal in ``recordings/goals/``, the simulator's truth in
 the sidecar, goals kept apart by task) live in :mod:`tactile_studio.control.goals`, the store
@@ -95,8 +96,13 @@ class GoalsPanel:
             self.new_name = gui.add_text("Rename to", "")
             self.rename = gui.add_button("Rename", icon="pencil")
             self.rename.on_click(lambda _: self._rename())
-            self.delete = gui.add_button("Delete", icon="trash", color="red")
+            self.delete = gui.add_button("Delete", icon="trash", color="red",
+                                         hint="moves the goal to goals/.trash; Undo brings it back")
             self.delete.on_click(lambda _: self._delete())
+        self.deleted: list[str] = []  # trash entries this session deleted, newest last (what Undo restores)
+        self.undo = gui.add_button("Undo delete", icon="arrow-back-up", visible=False,
+                                   hint="bring the last deleted goal back from goals/.trash")
+        self.undo.on_click(lambda _: self._undo_delete())
         with gui.add_folder("Upload a goal image"):
             self.upload = gui.add_upload_button(
                 "Upload goal image", icon="upload", mime_type="image/*",
@@ -107,6 +113,8 @@ class GoalsPanel:
             self.upload_bar = gui.add_progress_bar(0.0, animated=True, visible=False)
             self.preview = gui.add_image(np.zeros((h, w, 3), np.uint8), label="Uploaded image (not a goal yet)",
                                          format="png", visible=False)
+            self.upload_name = gui.add_text("Goal name", "", visible=False,
+                                            hint="the name it is saved under (from the file name; change it here)")
             self.accept = gui.add_button("Use as goal", icon="check", color="green", visible=False,
                                          hint="save it as a goal of this task and make it the active goal")
             self.accept.on_click(lambda _: self._accept_upload())
@@ -211,14 +219,36 @@ class GoalsPanel:
         if name is None:
             return
         try:
-            self.store.delete(name)
-        except RecordingError as exc:
+            entry = self.store.delete(name)
+        except (RecordingError, OSError) as exc:
             self.state.notify("Not deleted", str(exc), "warning")
             return
+        self.deleted.append(entry)
+        self._show_undo()
         goals = self.offered()[0]
         self.state.set_active_goal(goals[-1].name if goals else None)
         self.state.emit("goals", None)
-        self.state.notify("Goal deleted", name, "info")
+        self.state.notify("Goal deleted", f"{name} moved to {self.store.trash.name}/ in the goals folder; "
+                          "Undo delete brings it back", "info")
+
+    def _show_undo(self) -> None:
+        if self.deleted:
+            self.undo.label = f"Undo delete of {self.deleted[-1].split('-', 1)[1]}"
+        self.undo.visible = bool(self.deleted)
+
+    def _undo_delete(self) -> None:
+        if not self.deleted:
+            return
+        try:
+            goal = self.store.restore(self.deleted[-1])
+        except (RecordingError, OSError) as exc:
+            self.state.notify("Not restored", str(exc), "warning")
+            return
+        self.deleted.pop()
+        self._show_undo()
+        self.state.set_active_goal(goal.name)
+        self.state.emit("goals", goal.name)
+        self.state.notify("Goal restored", f"{goal.name} is back (the active goal)", "success")
 
     # -- uploads: received, checked and previewed; a goal only when the user says so ----------
     def _set_progress(self, fraction: float, text: str) -> None:
@@ -232,10 +262,11 @@ class GoalsPanel:
         if size_bytes > MAX_UPLOAD_BYTES:
             why = (f"{filename!r} is {mb:.1f} MB; goal images over {MAX_UPLOAD_BYTES // 2**20} MB are refused "
                    "before they are received (nothing is kept)")
-            self.upload_bar.visible = False
+            self._hide_pending()  # nothing stale stays on show to be saved by mistake
             self.upload_md.content = f"**Upload refused:** {why}"
             self.state.notify("Upload refused", why, "error")
             return False
+        self._hide_pending()  # a new upload replaces the one on show
         self._progress_shown = 0.0
         self._set_progress(0.0, f"receiving {filename!r} ({mb:.1f} MB)...")
         return True
@@ -254,14 +285,15 @@ class GoalsPanel:
             pending = inspect_upload(file.content, file.name, self.state.native_size, background,
                                      progress=lambda f, text: self._set_progress(0.6 + 0.4 * f, text + "..."))
         except RecordingError as exc:
-            self.upload_bar.visible = False
+            self._hide_pending()  # the previous preview and its "Use as goal" go: a refused upload saves nothing
             self.upload_md.content = f"**Upload refused:** {exc}"
             self.state.notify("Upload refused", str(exc), "error")
             return
         self.pending = pending
         self.upload_bar.visible = False
         self.preview.image = pending.frame
-        self.preview.visible = self.accept.visible = self.discard.visible = True
+        self.upload_name.value = self.store.upload_name(pending.filename) or self.store.next_name()
+        self.preview.visible = self.accept.visible = self.discard.visible = self.upload_name.visible = True
         lines = [f"**{pending.filename}** ({pending.size_bytes / 2**20:.2f} MB) passed the checks; it is not a "
                  "goal yet: **Use as goal** saves it for this task and makes it the active goal. "
                  "An uploaded goal has no ground truth: its runs report the image MSE, not mm."]
@@ -275,18 +307,22 @@ class GoalsPanel:
         if pending is None:
             return
         try:
-            goal = self.store.save(pending.frame, name=self.store.upload_name(pending.filename), rig=self.state.spec,
+            goal = self.store.save(pending.frame, name=self.upload_name.value.strip() or None, rig=self.state.spec,
                                    source="upload", task=self.state.task)
         except RecordingError as exc:
-            self.state.notify("Goal not saved", str(exc), "warning")
+            self.state.notify("Goal not saved", str(exc), "warning")  # the preview stays: change the name
             return
         self._clear_upload(f"saved as goal **{goal.name}** (active)")
         self.state.set_active_goal(goal.name)
         self.state.emit("goals", goal.name)
         self.state.notify("Goal uploaded", f"{goal.name} is the active goal", "success")
 
-    def _clear_upload(self, what: str) -> None:
+    def _hide_pending(self) -> None:
+        """No upload on show: its preview, name and buttons hidden, nothing left to save."""
         self.pending = None
-        self.preview.visible = self.accept.visible = self.discard.visible = False
+        self.preview.visible = self.accept.visible = self.discard.visible = self.upload_name.visible = False
         self.upload_bar.visible = False
+
+    def _clear_upload(self, what: str) -> None:
+        self._hide_pending()
         self.upload_md.content = f"last upload: {what}"
