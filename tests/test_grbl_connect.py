@@ -76,6 +76,34 @@ def test_a_second_process_is_refused_with_the_holders_pid(tmp_path, device):
     assert f"in use by pid {os.getpid()}" in done.stdout and "kill -INT" in done.stdout
 
 
+HOLD_THE_PORT = """
+import sys, time
+from tactile_studio.rig.grbl import GrblConfig, GrblStage
+with GrblStage(GrblConfig(port=sys.argv[1], boot_wait_s=0.0, connect_timeout_s=5.0)):
+    print("holding", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_the_busy_message_names_only_the_locks_holder_not_every_process_with_the_port_open(tmp_path, device):
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_THE_PORT, device.port], cwd=REPO, stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "MUJOCO_GL": "disable"})
+    try:
+        assert holder.stdout.readline().strip() == "holding"
+        onlooker = os.open(device.port, os.O_RDWR | os.O_NOCTTY)  # open, as a terminal would, without the lock
+        try:
+            with pytest.raises(DevicePortBusyError) as caught:
+                GrblStage(config(device.port))
+        finally:
+            os.close(onlooker)
+        text = str(caught.value)
+        assert f"in use by pid {holder.pid} (" in text and f"kill -INT {holder.pid})" in text, text
+        assert f"pid {os.getpid()}" not in text and "this process" not in text, text  # the onlooker holds no lock
+    finally:
+        holder.kill()
+        holder.wait()
+
+
 def test_ctrl_c_during_a_cli_jog_stops_the_machine_and_keeps_the_position(tmp_path, device, capsys):
     toml = rig_toml(tmp_path, device, feed_mm_min=1200.0)  # 20 mm/s: 150 mm take 7.5 s
 

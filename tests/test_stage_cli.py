@@ -58,11 +58,15 @@ def test_jog_home_stop_unlock(rig_toml, device, capsys):
     assert "at (-2.000, -1.000, -0.500) mm" in capsys.readouterr().out
     assert run(["stage", "--rig", broken, "home"]) == 0
     assert "homed; at (-1.000, -1.000, -1.000) mm" in capsys.readouterr().out
-    assert run(["stage", "--rig", broken, "stop"]) == 0
-    assert "stopped; state locked" in capsys.readouterr().out
+    lines = len(device.lines)
+    assert run(["stage", "--rig", broken, "stop"]) == 0  # an idle machine: nothing to stop
+    assert "nothing to stop: the machine is idle and was sent nothing" in capsys.readouterr().out
+    assert ord("!") not in device.realtime and 0x18 not in device.realtime  # no feed hold, no reset
+    assert set(device.lines[lines:]) <= {"$$", "$I", "$G"}  # nothing but the handshake's questions
+    assert run(["stage", "--rig", broken, "status"]) == 0
+    assert "state:    idle" in capsys.readouterr().out and device.state == "Idle"
     assert run(["stage", "--rig", broken, "unlock"]) == 0
     assert "unlocked; state idle" in capsys.readouterr().out
-    assert device.realtime.count(ord("!")) == 1
 
 
 def test_a_locked_stage_names_the_command_that_unlocks_it(rig_toml, device, capsys):

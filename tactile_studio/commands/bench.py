@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from tactile_studio.errors import ConfigError
-from tactile_studio.rig import SIM_TASKS as TASKS
 from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
+from tactile_studio.tasks import TASK_NAMES as TASKS  # the leaf: no simulator loaded to parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from tactile_studio.rig import SIM_TASKS
 from tactile_studio.rig.sim.bench import LEVELS
+from tactile_studio.tasks import TASK_NAMES as SIM_TASKS  # the leaf: no simulator loaded to parse
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -11,15 +11,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from tactile_studio.errors import ConfigError, RecordingError
 
 DEFAULT_DIR = Path("recordings/goals")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from tactile_studio.rig import SIM_TASKS
+    from tactile_studio.tasks import TASK_NAMES as SIM_TASKS  # the leaf: no simulator loaded to parse
 
     p = sub.add_parser(
         "goals",
@@ -78,7 +76,7 @@ def _when(goal) -> str:
 def _position(goal) -> str:
     if goal.position_mm is None:
         return "-"
-    return "(" + ", ".join(f"{v + 0.0:.3f}" for v in np.round(goal.position_mm, 3)) + ") mm"
+    return "(" + ", ".join(f"{round(float(v), 3) + 0.0:.3f}" for v in goal.position_mm) + ") mm"
 
 
 def run_list(args: argparse.Namespace) -> int:

@@ -13,8 +13,8 @@ import sys
 import threading
 from pathlib import Path
 
+from tactile_studio.commands import LazyChoices
 from tactile_studio.commands.sigint import on_ctrl_c
-from tactile_studio.control.registry import ALL_CONTROLLERS
 from tactile_studio.errors import ConfigError
 
 
@@ -46,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=ALL_CONTROLLERS, default="mpc",
+    p.add_argument("--controller", choices=LazyChoices("tactile_studio.control.registry", "ALL_CONTROLLERS"),
+                   default="mpc", metavar="CONTROLLER",
                    help="mpc (default; the paper's planner), mpc_plus (with gradient refinement, an effort penalty "
                    "and offset correction, not in the paper), centroid (the paper's fixed-step baseline), "
                    "centroid_p (proportional centroid controller, not in the paper) or oracle (simulated rigs: "

@@ -5,10 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from tactile_studio.errors import ConfigError
-from tactile_studio.imageio import write_png
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -44,6 +41,9 @@ def parse_move(text: str) -> tuple[float, float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tactile_studio.imageio import write_png
     from tactile_studio.rig import open_rig, to_model_image
 
     moves = [parse_move(m) for m in args.move]

@@ -18,8 +18,6 @@ import logging
 import sys
 import threading
 
-import numpy as np
-
 from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.errors import StageAlarmError
 from tactile_studio.wording import cli_command, for_cli
@@ -41,12 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         jog.add_argument(axis, type=float, metavar=axis.upper(), help=f"{axis[1]} move, mm")
     actions.add_parser("home", help="run the machine's homing cycle ($H)")
     actions.add_parser("unlock", help="clear a stop or alarm: reconnect a lost port, reset where GRBL needs it, $X")
-    actions.add_parser("stop", help="emergency stop: feed hold, reset only where needed; locked until unlock")
+    actions.add_parser("stop", help="emergency stop of a moving machine: feed hold, reset only where needed; "
+                       "locked until unlock (an idle machine is left idle, sent nothing)")
     p.set_defaults(func=run)
 
 
 def _fmt(vec) -> str:
-    return "(" + ", ".join(f"{v:.3f}" for v in np.asarray(vec, dtype=float)) + ") mm"
+    return "(" + ", ".join(f"{float(v):.3f}" for v in vec) + ") mm"
 
 
 def _print_status(stage, spec: str) -> None:
@@ -142,8 +141,11 @@ def run(args: argparse.Namespace) -> int:
             stage.unlock()
             print(f"unlocked; state {stage.state}, at {_fmt(stage.position_mm)}")
         elif args.action == "stop":
-            stage.stop()
-            print(f"stopped; state {stage.state} (run `{cli_command('unlock', args.rig)}` to move again)")
+            if stage.state == "idle":  # at rest: a feed hold (or a reset) would only lock it, for nothing
+                print(f"nothing to stop: the machine is idle and was sent nothing; at {_fmt(stage.position_mm)}")
+            else:
+                stage.stop()
+                print(f"stopped; state {stage.state} (run `{cli_command('unlock', args.rig)}` to move again)")
     finally:
         close()
     return 0

@@ -15,7 +15,6 @@ import threading
 import time
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from tactile_studio.errors import ConfigError, DeviceNotConnectedError, DeviceTimeoutError
@@ -89,6 +88,8 @@ class CameraConfig:
 
 
 def _warp_matrix(corners, size):
+    import cv2  # OpenCV loads with the first camera, not with the config (`stage status`)
+
     src = np.asarray(corners, dtype=np.float32)
     if size is None:
         w = max(np.linalg.norm(src[1] - src[0]), np.linalg.norm(src[2] - src[3]))
@@ -133,6 +134,8 @@ class CameraSensor:
         log.info("camera %s open: captured %s, native %s", config.device, first.shape[:2], self._native)
 
     def _open(self):
+        import cv2  # OpenCV loads with the first camera, not with the config (`stage status`)
+
         cfg = self.config
         if cfg.is_file and not os.path.isfile(cfg.device):
             raise DeviceNotConnectedError(f"camera video file {cfg.device!r} does not exist")
@@ -151,6 +154,8 @@ class CameraSensor:
         return cap
 
     def _grab_loop(self) -> None:
+        import cv2  # OpenCV loads with the first camera, not with the config (`stage status`)
+
         cfg = self.config
         period = 0.0
         if cfg.is_file:
@@ -202,6 +207,8 @@ class CameraSensor:
 
     def _process(self, bgr: np.ndarray) -> np.ndarray:
         """Captured BGR frame -> warped, cropped RGB ``uint8 (H, W, 3)``."""
+        import cv2  # OpenCV loads with the first camera, not with the config (`stage status`)
+
         img = bgr
         if self._warp is not None:
             matrix, (h, w) = self._warp

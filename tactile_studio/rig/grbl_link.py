@@ -37,36 +37,48 @@ log = logging.getLogger(__name__)
 STATUS_REASK_S = 0.25  # a status query sends '?' again this often until it is answered (a report lost in transit)
 
 
-def port_holders(port: str) -> list[str]:
-    """Who has ``port`` open, as ``pid 1234 (command line)``, from ``/proc`` (Linux); [] elsewhere.
-
-    Best effort: processes of other users are not readable and are left out.
-    """
+def lock_holders(port: str, locks_path: str = "/proc/locks") -> list[int]:
+    """The pids holding a ``flock`` on ``port`` (the lock pyserial's ``exclusive=True`` takes), read
+    from ``/proc/locks`` (Linux; [] elsewhere). Only the lock counts: a program that merely has the
+    port open (a terminal, a second opener waiting) holds no lock and is not named."""
     try:
-        target = os.path.realpath(port)
-        pids = [name for name in os.listdir("/proc") if name.isdigit()]
+        st = os.stat(os.path.realpath(port))
+        with open(locks_path) as f:
+            lines = f.read().splitlines()
     except OSError:
         return []
-    found = []
-    for pid in pids:
-        try:
-            fds = os.listdir(f"/proc/{pid}/fd")
-        except OSError:
+    device = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
+    pids = []
+    for line in lines:
+        # "1: FLOCK  ADVISORY  WRITE 15709 00:1b:4 0 EOF"; a waiter's line has "->" after the number
+        fields = line.split()
+        if len(fields) < 6 or fields[1] == "->" or fields[1] != "FLOCK":
             continue
-        for fd in fds:
-            try:
-                if os.readlink(f"/proc/{pid}/fd/{fd}") != target:
-                    continue
-            except OSError:
-                continue
-            try:
-                with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    cmdline = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
-            except OSError:
-                cmdline = "?"
-            me = ", this process" if int(pid) == os.getpid() else ""
-            found.append(f"pid {pid} ({cmdline[:80]}{me})")
-            break
+        try:
+            major, minor, inode = fields[5].split(":")
+            where = (int(major, 16), int(minor, 16), int(inode))
+            pid = int(fields[4])
+        except ValueError:
+            continue
+        if where == device and pid not in pids:
+            pids.append(pid)
+    return pids
+
+
+def port_holders(port: str) -> list[str]:
+    """Who holds ``port``'s lock, as ``pid 1234 (command line)`` (:func:`lock_holders`); [] where unknown.
+
+    Best effort: the command line of another user's process may be unreadable ("?").
+    """
+    found = []
+    for pid in lock_holders(port):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            cmdline = "?"
+        me = ", this process" if pid == os.getpid() else ""
+        found.append(f"pid {pid} ({cmdline[:80]}{me})")
     return found
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from tactile_studio.rig.base import MODEL_SIZE
@@ -15,6 +14,8 @@ def to_model_image(frame: np.ndarray, size: tuple[int, int] = MODEL_SIZE) -> np.
     h, w = size
     if frame.shape[:2] == (h, w):
         return frame.copy()
+    import cv2  # on first use: drivers that never make a model image do not load OpenCV
+
     return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
 
 
