@@ -116,3 +116,25 @@ def test_a_refused_upload_clears_the_previous_preview(studio, page, tmp_path, ba
     expect(page.get_by_role("button", name="Use as goal")).to_be_hidden()
     assert studio.panels["goals"].pending is None  # nothing left that could be saved
     assert not any(n.startswith("good") for n in goal_files(studio))
+
+
+Z_INDEX_JS = """() => {
+  const n = document.querySelector('.mantine-Notifications-root');
+  const m = document.querySelector('.mantine-Modal-inner');
+  return [n ? Number(getComputedStyle(n).zIndex) : null, m ? Number(getComputedStyle(m).zIndex) : null];
+}"""
+
+
+def test_an_enlarged_image_is_not_covered_by_the_toasts(studio, page):
+    image = page.locator('xpath=//*[normalize-space(text())="Active goal"]/following::img[1]')
+    image.hover()
+    page.locator("button:has(svg.tabler-icon-maximize)").first.click()
+    expect(page.locator(".mantine-Modal-content")).to_be_visible()
+    studio.state.notify("A notice", "it arrives while the picture is enlarged", "info")
+    expect(page.get_by_text("it arrives while the picture is enlarged")).to_be_attached()
+    toasts, modal = page.evaluate(Z_INDEX_JS)
+    assert toasts < modal, (toasts, modal)  # under the modal, not on top of it
+    page.keyboard.press("Escape")
+    expect(page.locator(".mantine-Modal-content")).to_be_hidden()
+    toasts, _ = page.evaluate(Z_INDEX_JS)
+    assert toasts >= 400  # viser's own stacking again once the modal is closed

@@ -409,7 +409,7 @@ def test_state_motion_stop_and_lend(tmp_path):
         state.post_move_by((1.0, 0.0, 0.0))
         state._moves.join()
         assert state.rig.stage.position_mm[0] == pytest.approx(x0 + 1.0, abs=0.05)
-        assert ("Stage", "warning") in notes  # the refused move says why
+        assert ("Locked", "warning") in notes  # the refused move says why (locked: press Unlock)
         state.post_unlock()
         state._moves.join()
         assert state.rig.stage.state == "idle"
@@ -933,9 +933,9 @@ def test_strip_labels_grow_with_their_tiles():
     assert big.shape == (48 * PANEL_SCALE + label_height(64 * PANEL_SCALE), 64 * PANEL_SCALE, 3)
     # three across the ~360 px panel: a tile ~120 px wide, its label bar ~15 px high there
     assert label_height(64 * PANEL_SCALE) * 120 / (64 * PANEL_SCALE) >= 14
-    # a long label shrinks a little, then is cut to its tile; it never spills over
+    # a long label shrinks a little, then wraps onto a second line (the bar grows); it never spills over
     bar = label_bar("2 mpc_plus 0.96 mm, success", 256)
-    assert bar.shape == (label_height(256), 256, 3) and (bar[:, -3:] == bar[0, 0]).all()
+    assert bar.shape == (2 * label_height(256), 256, 3) and (bar[:, -3:] == bar[0, 0]).all()
 
 
 def test_models_are_listed_by_their_task(tmp_path):

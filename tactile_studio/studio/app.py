@@ -39,6 +39,13 @@ log = logging.getLogger(__name__)
 LOOPBACK_NAMES = ("localhost",)
 TRUTH_EVERY = 3  # the simulator's object pose (for the 3D view) every 3rd frame: ~10 Hz
 NOTIFY_COLORS = {"error": "red", "warning": "yellow", "success": "green", "info": "blue"}
+# The page's only style rules. viser's toasts (Mantine notifications, z-index 400) sit above its
+# image modal (200) and covered the enlarged picture: while a modal is open they go under it.
+# A long modal title wraps instead of running out of its header.
+STUDIO_CSS = """
+body:has(.mantine-Modal-content) .mantine-Notifications-root { z-index: 150 !important; }
+.mantine-Modal-title { white-space: normal; overflow-wrap: anywhere; }
+"""
 
 
 class PortBusyError(TactileStudioError, OSError):
@@ -186,6 +193,7 @@ class Studio:
         gui = server.gui
         gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         gui.add_markdown(f"**tactile-studio** &nbsp; rig `{state.spec}` &nbsp; workspace `{state.workspace}`")
+        gui.add_html(f"<style>{STUDIO_CSS}</style>")  # innerHTML applies a style element (it runs no script)
         warning = host_warning(self.config.host)
         for text in ([warning] if warning else []) + [f"WARNING: {w}" for w in getattr(rig, "warnings", [])]:
             gui.add_markdown(f"**{text}**")

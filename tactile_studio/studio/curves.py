@@ -133,6 +133,8 @@ class Plot:
     image: np.ndarray  # RGB uint8 (H, W, 3)
     x_ticks: list[Tick]
     y_ticks: list[Tick]
+    frame_px: tuple[int, int, int, int] | None = None  # (left, top, right, bottom) of the axes' box
+    legend_px: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) of the legend, above the box
 
 
 def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", log_y: bool = False,
@@ -171,6 +173,11 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
     label_w = max(cv2.getTextSize(t.label, FONT, fs, thick)[0][0] for t in y_ticks)
     left, right = int(label_w + 22 * scale), w - int(22 * scale)
     top, bottom = int((84 if note else 54) * scale), h - int(70 * scale)
+    # The legend is one row above the axes' box, never inside it: inside, it hid whatever curve
+    # ran through its corner (the validation loss, late in a run, in the top right).
+    legend_row = _legend_row(series, pts, left, top, fs, thick, scale)
+    if legend_row is not None:
+        top = legend_row[3] + int(8 * scale)
 
     def px(x: np.ndarray) -> np.ndarray:
         return left + (x - x0) / (x1 - x0 or 1.0) * (right - left)
@@ -214,23 +221,31 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
         if s.markers or len(xy) == 1:
             for x, y in xy:
                 cv2.circle(img, (int(x), int(y)), max(3, int(5 * scale)), color, -1, cv2.LINE_AA)
-    _legend(img, series, pts, right, top, fs, thick, scale)
-    return Plot(img, x_ticks, y_ticks)
+    if legend_row is not None:
+        _draw_legend(img, series, pts, legend_row, fs, thick, scale)
+    return Plot(img, x_ticks, y_ticks, frame_px=(left, top, right, bottom), legend_px=legend_row)
 
 
-def _legend(img, series, pts, right: int, top: int, fs: float, thick: int, scale: float) -> None:
-    shown = [(k, s) for k, (s, p) in enumerate(zip(series, pts, strict=True)) if len(p)]
-    if len(shown) < 2 and not any(s.label for _, s in shown):
-        return
+def _legend_row(series, pts, left: int, top: int, fs: float, thick: int, scale: float):
+    """Where the legend goes: (x0, y0, x1, y1), a row starting at the axes' left edge where their box
+    would start; None when there is nothing to name."""
+    shown = [s for s, p in zip(series, pts, strict=True) if len(p)]
+    if len(shown) < 2 and not any(s.label for s in shown):
+        return None
     fs *= 0.85
-    line_h = int(30 * scale)
-    width = max(cv2.getTextSize(s.label, FONT, fs, thick)[0][0] for _, s in shown) + int(52 * scale)
-    x0, y0 = right - width - int(8 * scale), top + int(8 * scale)
-    cv2.rectangle(img, (x0, y0), (x0 + width, y0 + line_h * len(shown) + int(8 * scale)), (255, 255, 255), -1)
-    cv2.rectangle(img, (x0, y0), (x0 + width, y0 + line_h * len(shown) + int(8 * scale)), GRID, 1)
-    for row, (k, s) in enumerate(shown):
-        y = y0 + int(26 * scale) + row * line_h
+    width = sum(cv2.getTextSize(s.label, FONT, fs, thick)[0][0] + int(60 * scale) for s in shown)
+    return (left, top, left + width, top + int(28 * scale))
+
+
+def _draw_legend(img, series, pts, row, fs: float, thick: int, scale: float) -> None:
+    fs *= 0.85
+    x, y0, _, y1 = row
+    y = y1 - int(8 * scale)
+    for k, (s, p) in enumerate(zip(series, pts, strict=True)):
+        if not len(p):
+            continue
         color = COLORS[k % len(COLORS)]
-        cv2.line(img, (x0 + int(8 * scale), y - int(7 * scale)), (x0 + int(36 * scale), y - int(7 * scale)), color,
-                 max(2, thick + 1), cv2.LINE_AA)
-        cv2.putText(img, s.label, (x0 + int(42 * scale), y), FONT, fs, TEXT, thick, cv2.LINE_AA)
+        cv2.line(img, (x, y - int(7 * scale)), (x + int(28 * scale), y - int(7 * scale)), color, max(2, thick + 1),
+                 cv2.LINE_AA)
+        cv2.putText(img, s.label, (x + int(34 * scale), y), FONT, fs, TEXT, thick, cv2.LINE_AA)
+        x += cv2.getTextSize(s.label, FONT, fs, thick)[0][0] + int(60 * scale)

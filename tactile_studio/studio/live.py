@@ -146,10 +146,38 @@ def contact_text(force_n: float | None, frame: np.ndarray | None, background: np
 NO_FRAME_TEXT = {"lent": "hardware lent to a job", "fault": "rig disconnected: press Unlock"}
 
 
+PLACEHOLDER_MARGIN_PX = 10
+
+
 def lent_placeholder(shape: tuple[int, int], text: str = NO_FRAME_TEXT["lent"], *, scale: float = 0.6) -> np.ndarray:
-    img = np.full((*shape, 3), 35, np.uint8)
-    cv2.putText(img, text, (10, shape[0] // 2), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (230, 230, 230), 1 if scale < 1 else 2, cv2.LINE_AA)
+    """A dark (h, w) RGB image with ``text`` in it, whole: at ``scale`` where it fits, else on
+    more lines (at word breaks), else smaller; never cut at the right edge."""
+    h, w = shape
+    img = np.full((h, w, 3), 35, np.uint8)
+    room = w - 2 * PLACEHOLDER_MARGIN_PX
+    font = cv2.FONT_HERSHEY_SIMPLEX
+
+    def width(line: str, s: float) -> int:
+        return cv2.getTextSize(line, font, s, 1 if s < 1 else 2)[0][0]
+
+    def wrapped(s: float) -> list[str]:
+        lines: list[str] = []
+        for word in text.split():
+            if lines and width(f"{lines[-1]} {word}", s) <= room:
+                lines[-1] = f"{lines[-1]} {word}"
+            else:
+                lines.append(word)
+        return lines
+
+    lines = wrapped(scale)
+    line_h = lambda s: int(cv2.getTextSize("Ag", font, s, 1)[0][1] * 1.8)  # noqa: E731
+    while scale > 0.3 and (max(width(line, scale) for line in lines) > room or len(lines) * line_h(scale) > h - 4):
+        scale *= 0.9
+        lines = wrapped(scale)
+    top = (h - len(lines) * line_h(scale)) // 2 + int(line_h(scale) * 0.75)
+    for i, line in enumerate(lines):
+        cv2.putText(img, line, (PLACEHOLDER_MARGIN_PX, top + i * line_h(scale)), font, scale, (230, 230, 230),
+                    1 if scale < 1 else 2, cv2.LINE_AA)
     return img
 
 

@@ -131,6 +131,14 @@ def planned_steps(record) -> list[int]:
     return [int(i) for i in np.flatnonzero(record.arrays["planned"])]
 
 
+def step_caption(step: int, steps: int, planned: list[int]) -> str:
+    """Which control step is on show, counted as the run counts them: a 20-step run has steps 0-19
+    (step 0 acts before any plan, so its 19 plans are at steps 1-19), never "1 of 19"."""
+    where = f"steps {planned[0]}-{planned[-1]}" if len(planned) > 1 else f"step {planned[0]}"
+    return (f"step {step} of this {steps}-step run (steps 0-{steps - 1}; plans at {where}): its plan, "
+            "predicted vs real frames below")
+
+
 def _goal_line(record) -> str:
     goal = record.info.get("goal") if isinstance(record.info.get("goal"), dict) else {}
     name = goal.get("name") or "(not recorded: a run made outside the studio)"
@@ -210,7 +218,7 @@ def run_view(root: Path, step: int | None = None, record=None) -> tuple[np.ndarr
         cost = record.arrays["costs"][k]
         parts = [head, *titled(f"step {k}'s plan" + (f", cost {cost:.5f}" if np.isfinite(cost) else "")
                                + ": predicted / real", rows, width=head.shape[1])]
-        text += f"\n\nstep {k} of {len(planned)} planned steps: predicted vs real frames below"
+        text += "\n\n" + step_caption(k, record.steps, planned)
     else:
         grid = frames_grid(frames, scale=PANEL_SCALE, cols=COMPARE_COLS, gap_px=8)
         parts = [head, *titled("every frame of the run", grid)]

@@ -33,18 +33,42 @@ def label_height(width_px: int) -> int:
     return max(14, int(round(0.15 * width_px - 5)))
 
 
-def label_bar(text: str, width_px: int, *, height_px: int | None = None, color=LABEL_COLOR) -> np.ndarray:
-    """One line of ``text`` in a bar ``width_px`` wide (the font fills the bar; text that does not fit is cut)."""
+def label_bar(text: str, width_px: int, *, height_px: int | None = None, color=LABEL_COLOR,
+              max_lines: int = 3) -> np.ndarray:
+    """``text`` in a bar ``width_px`` wide, one line of ``height_px`` (the font fills it) per line.
+
+    A label that does not fit shrinks a little, then wraps at spaces onto up to ``max_lines``
+    lines (the bar grows), and only then is its end cut: the image's label is part of the
+    image, so a cut label stays cut when the picture is enlarged.
+    """
     h = height_px or label_height(width_px)
-    bar = np.full((h, max(1, width_px), 3), BACKGROUND, np.uint8)
     scale = h / 36.0
     thickness = 1 if h < 24 else 2
-    smallest = 0.75 * scale  # a long label shrinks a little before it is cut
-    while scale > smallest and cv2.getTextSize(text, FONT, scale, thickness)[0][0] > width_px - 4:
+    room = width_px - 4
+    fits = lambda line: cv2.getTextSize(line, FONT, scale, thickness)[0][0] <= room  # noqa: E731
+    smallest = 0.75 * scale  # a long label shrinks a little before it wraps
+    while scale > smallest and not fits(text):
         scale *= 0.95
-    while text and cv2.getTextSize(text, FONT, scale, thickness)[0][0] > width_px - 4:
-        text = text[:-1]
-    cv2.putText(bar, text, (3, h - max(3, int(round(0.27 * h)))), FONT, scale, color, thickness, cv2.LINE_AA)
+    lines = [text]
+    if not fits(text):
+        lines = []
+        for word in text.split(" "):
+            if lines and fits(f"{lines[-1]} {word}"):
+                lines[-1] = f"{lines[-1]} {word}"
+                continue
+            while not fits(word):  # a word wider than the bar (a long file name) breaks where it must
+                cut = max(1, next(n for n in range(len(word), 0, -1) if fits(word[:n]) or n == 1))
+                lines.append(word[:cut])
+                word = word[cut:]
+            lines.append(word)
+        if len(lines) > max_lines:
+            lines = lines[:max_lines - 1] + [" ".join(lines[max_lines - 1:])]
+    bar = np.full((h * len(lines), max(1, width_px), 3), BACKGROUND, np.uint8)
+    for i, line in enumerate(lines):
+        while line and not fits(line):
+            line = line[:-1]
+        cv2.putText(bar, line, (3, (i + 1) * h - max(3, int(round(0.27 * h)))), FONT, scale, color, thickness,
+                    cv2.LINE_AA)
     return bar
 
 
