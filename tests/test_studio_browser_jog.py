@@ -36,9 +36,9 @@ def studio(tmp_path_factory):
     notes: list[tuple[float, str, str]] = []
     notify = s.state.notify
 
-    def recording(title, body, level="info"):
+    def recording(title, body, level="info", **where):
         notes.append((time.monotonic(), title, body))
-        notify(title, body, level)
+        notify(title, body, level, **where)
 
     s.state.notify = recording  # the motion worker's notices, with when they came
     s.notes = notes

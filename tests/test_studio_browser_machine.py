@@ -29,11 +29,16 @@ def studio(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def page(studio, tmp_path_factory):
-    with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
-        pg = studio_page(context, studio.url, WAIT_MS, ready_button="Lower until contact")
-        pg.add_style_tag(content=HIDE_SCENE)
-        yield pg
+def context(tmp_path_factory):
+    with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as ctx:
+        yield ctx
+
+
+@pytest.fixture(scope="module")
+def page(studio, context):
+    pg = studio_page(context, studio.url, WAIT_MS, ready_button="Lower until contact")
+    pg.add_style_tag(content=HIDE_SCENE)
+    return pg
 
 
 def badge(page):
@@ -125,3 +130,26 @@ def test_a_go_to_outside_the_travel_box_is_refused_not_clamped(studio, page):
     assert abs(studio.state.rig.stage.position_mm - before).max() < 1e-6  # nothing moved
     assert studio.panels["jog"].target.value == (50.0, -50.0, 2.0)  # the typed target stays, to correct it
     playwright_api.expect(badge(page)).to_have_attribute("data-state", "Idle")
+
+
+def test_two_tabs_see_each_other_and_their_shared_step(studio, page, context):
+    playwright_api.expect(page.get_by_text("1 browser tab connected")).to_be_visible(timeout=WAIT_MS)
+    other = context.new_page()
+    try:
+        other.set_default_timeout(WAIT_MS)
+        other.goto(studio.url)
+        other.add_style_tag(content=HIDE_SCENE)
+        button(other, "Lower until contact").wait_for(timeout=3 * WAIT_MS)  # a second page on 2 busy cores
+        for tab in (page, other):
+            playwright_api.expect(tab.get_by_text("2 browser tabs connected")).to_be_visible(timeout=WAIT_MS)
+        other.get_by_label("Step (mm)").click()
+        other.get_by_role("option", name="6", exact=True).click()
+        wait_until(lambda: studio.panels["jog"].step.value == "6", what="the 6 mm step")
+        # the first tab shows the shared value and is told who changed it; the tab that changed it is not
+        playwright_api.expect(page.get_by_label("Step (mm)")).to_have_value("6", timeout=WAIT_MS)
+        playwright_api.expect(page.get_by_text("another tab set the step to 6 mm")).to_be_visible(timeout=WAIT_MS)
+        time.sleep(0.5)
+        assert other.get_by_text("another tab set the step to 6 mm").count() == 0
+    finally:
+        other.close()
+    playwright_api.expect(page.get_by_text("1 browser tab connected")).to_be_visible(timeout=WAIT_MS)

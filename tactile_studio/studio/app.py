@@ -188,7 +188,7 @@ class Studio:
         state = StudioState(rig, self.config.workspace)
         runner = JobRunner(state.hardware, after_failure=lambda job: state.lift_clear())
         state.cancel_jobs = runner.cancel
-        state.set_notify_sink(self._notify_all)
+        state.set_notify_sink(self._notify_all, self._notify_others)
         self.state, self.runner = state, runner
         gui = server.gui
         gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
@@ -219,11 +219,19 @@ class Studio:
         with tabs.add_tab("Review", "movie"):
             review = ReviewPanel(gui, state)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
+        # Every tab sees how many tabs are connected (they drive one machine and share its settings).
+        server.on_client_connect(lambda _: jog.show_clients(len(server.get_clients())))
+        server.on_client_disconnect(lambda _: jog.show_clients(len(server.get_clients())))  # already removed
 
     def _notify_all(self, title: str, body: str, level: str) -> None:
+        self._notify_others(title, body, level, None)
+
+    def _notify_others(self, title: str, body: str, level: str, skip_client: int | None) -> None:
         if self.server is None:
             return
-        for client in self.server.get_clients().values():
+        for client_id, client in self.server.get_clients().items():
+            if client_id == skip_client:
+                continue
             try:
                 client.add_notification(title, body, color=NOTIFY_COLORS.get(level), with_close_button=True,
                                         auto_close_seconds=10.0 if level == "error" else 5.0)

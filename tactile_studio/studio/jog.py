@@ -73,6 +73,14 @@ def format_position(position_mm, stage_state: str) -> str:
     return f"**Position:** x {x:.3f} &nbsp; y {y:.3f} &nbsp; z {z:.3f} mm ({state})"
 
 
+def clients_text(count: int) -> str:
+    """The line under the readout: how many tabs watch (and may drive) the machine, and what they share."""
+    if count <= 1:
+        return "<small>1 browser tab connected</small>" if count == 1 else "<small>no browser tab connected</small>"
+    return (f"<small>**{count} browser tabs connected**: they drive one machine and share the step, feed and "
+            "go-to target (a change in one shows in all)</small>")
+
+
 def _rounded(position_mm) -> tuple[float, float, float]:
     """A position for the go-to fields, to the micrometre (no "-0.0")."""
     return tuple(round(float(v), 3) + 0.0 for v in position_mm)  # type: ignore[return-value]
@@ -248,13 +256,18 @@ class JogPanel:
         self.unlock.on_click(lambda _: self.state.post_unlock())
         self.badge = gui.add_html(badge_html(self.machine, []))
         self.readout = gui.add_markdown(format_position(None, "starting"))
+        self.clients = gui.add_markdown(clients_text(0))
 
     def build(self, gui) -> None:
         state = self.state
-        self.step = gui.add_dropdown("Step (mm)", STEPS_MM, initial_value=DEFAULT_STEP_MM)
+        self.step = gui.add_dropdown("Step (mm)", STEPS_MM, initial_value=DEFAULT_STEP_MM,
+                                     hint="shared by every tab: a change here shows (and is announced) in all")
         max_feed = max(FEED_MIN_MM_MIN + 10.0, math.floor(state.stage_max_feed_mm_min() / 10.0) * 10.0)
         self.feed = gui.add_slider("Feed (mm/min)", min=FEED_MIN_MM_MIN, max=max_feed, step=10.0,
-                                   initial_value=min(DEFAULT_FEED_MM_MIN, max_feed))
+                                   initial_value=min(DEFAULT_FEED_MM_MIN, max_feed),
+                                   hint="shared by every tab: a change here shows (and is announced) in all")
+        self.step.on_update(lambda event: self._shared_changed(event, "the step", f"{self.step.value} mm"))
+        self.feed.on_update(lambda event: self._shared_changed(event, "the feed", f"{self.feed.value:g} mm/min"))
         for axis in AXES:
             for sign in ("+", "-"):
                 label = f"{sign}{axis}"
@@ -333,6 +346,16 @@ class JogPanel:
         if text != self._readout_text:
             self._readout_text = text
             self.readout.content = text
+
+    def _shared_changed(self, event, what: str, value: str) -> None:
+        """A tab changed a setting every tab shares: tell the others (a change by the server is not news)."""
+        if event.client_id is not None:
+            self.state.notify("Shared setting changed", f"another tab set {what} to {value}; every tab's jogs use it",
+                              "info", skip_client=event.client_id)
+
+    def show_clients(self, count: int) -> None:
+        """How many browser tabs are connected (the app calls this as they come and go)."""
+        self.clients.content = clients_text(count)
 
     def _follow(self, sample: Sample) -> None:
         """The go-to fields follow the stage while it is idle and has moved since they were last set

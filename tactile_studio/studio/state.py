@@ -97,6 +97,7 @@ class StudioState(MotionWorker):
         self.stops = StopHistory()
         self._listeners: dict[str, list[Callable]] = defaultdict(list)
         self._notify_sink: Callable[[str, str, str], None] | None = None
+        self._others_sink: Callable[[str, str, str, int], None] | None = None
         self._moves: queue.Queue = queue.Queue()
         self._jog: Jog | None = None  # the continuous jog (or probe) posted last, until it ends
         self._jog_lock = threading.Lock()
@@ -133,14 +134,19 @@ class StudioState(MotionWorker):
             except Exception:  # one broken listener must not silence the others
                 log.exception("listener of %r failed", topic)
 
-    def set_notify_sink(self, sink: Callable[[str, str, str], None]) -> None:
-        self._notify_sink = sink
+    def set_notify_sink(self, sink: Callable[[str, str, str], None],
+                        others: Callable[[str, str, str, int], None] | None = None) -> None:
+        """Where notifications go: ``sink`` for every browser; ``others`` for all but one (see :meth:`notify`)."""
+        self._notify_sink, self._others_sink = sink, others
 
-    def notify(self, title: str, body: str, level: str = "info") -> None:
-        """Show a notification in every browser (level: info, success, warning, error)."""
+    def notify(self, title: str, body: str, level: str = "info", *, skip_client: int | None = None) -> None:
+        """Show a notification in every browser (level: info, success, warning, error), or in every
+        browser but ``skip_client`` (the tab whose own change it reports)."""
         body = for_studio(body)  # the driver's "call unlock()" is the studio's "press Unlock"
         (log.warning if level in ("warning", "error") else log.info)("%s: %s", title, body)
-        if self._notify_sink is not None:
+        if skip_client is not None and self._others_sink is not None:
+            self._others_sink(title, body, level, skip_client)
+        elif self._notify_sink is not None:
             self._notify_sink(title, body, level)
 
     def set_active_goal(self, name: str | None) -> None:
