@@ -16,6 +16,7 @@ from pathlib import Path
 from tactile_studio.commands import LazyChoices
 from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.errors import ConfigError
+from tactile_studio.wording import for_cli
 
 
 class _PlannerDefaults(argparse.HelpFormatter):
@@ -153,11 +154,12 @@ def run(args: argparse.Namespace) -> int:
         end = record.info.get("end_position_mm")
         where = (f"the sensor was lifted to z {end[2]:.2f} mm" if end is not None
                  else "the sensor could not be lifted: check the machine")
-        print(f"the run failed after {record.steps} of {args.steps} steps: {record.info['failed']}; {where}; "
+        print(f"the run failed after {record.steps} of {args.steps} steps: {for_cli(record.info['failed'], args.rig)}; "
+              f"{where}; "
               f"the steps so far are in {out}", file=sys.stderr)
         return 1
     if record.info.get("stopped"):
-        print(f"the stage stopped the run: {record.info['stopped']}", file=sys.stderr)
+        print(f"the stage stopped the run: {for_cli(record.info['stopped'], args.rig)}", file=sys.stderr)
         return 1
     if record.info.get("cancelled"):
         print(f"cancelled after {record.steps} of {args.steps} steps", file=sys.stderr)
