@@ -34,6 +34,7 @@ from tactile_studio.studio.strips import (
     vstack,
 )
 from tactile_studio.studio.workspace import Skipped
+from tactile_studio.wording import for_studio
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +156,7 @@ def run_summary(root: Path, record) -> str:
     lines = [f"**{root.name}**: {record.controller} on `{record.rig}`, {record.steps} steps"
              + (f" (**{ending}**)" if ending else ""), _goal_line(record)]
     if info.get("failed"):
-        lines.append(f"- failed: {info['failed']}")
+        lines.append(f"- failed: {for_studio(str(info['failed']))}")
     if metrics.get("l2_mm") is not None:
         lines.append(f"- final L2 to the goal: **{metrics['l2_mm']:.3f} mm** (true pressure centroids)")
     elif metrics.get("l2_missing") or not record.goal_truth:
