@@ -26,7 +26,11 @@ _PHRASES = (
 STAGE_CALL = re.compile(r"\b(?:unlock|home|stop|cancel_jog)\(\)")  # what must never reach a person (tests look for it)
 
 
-def _translate(text: str, remedy: Callable[[str], str]) -> str:
+_STOPPED_BY = re.compile(r"stopped by stop\(\)")  # a lock reason: who stopped it, not what to do
+
+
+def _translate(text: str, remedy: Callable[[str], str], stopped_by: str) -> str:
+    text = _STOPPED_BY.sub(stopped_by, text)
     for pattern, template in _PHRASES:
         text = pattern.sub(lambda m, t=template: t.format(*(remedy(g) for g in m.groups())), text)
     return re.sub(_CALL, lambda m: remedy(m.group(1)), text)
@@ -37,7 +41,7 @@ def for_studio(text: str) -> str:
     def press(name: str) -> str:
         button = BUTTONS[name]
         return button if name == "cancel_jog" else f"press {button}"
-    return _translate(text, press)
+    return _translate(text, press, "stopped by STOP")
 
 
 def cli_command(action: str, rig: str | None = None) -> str:
@@ -53,4 +57,4 @@ def for_cli(text: str, rig: str | None = None) -> str:
         if name == "stop":
             return f"run `{cli_command('stop', rig)}`"
         return f"run `{cli_command(name, rig)}`"
-    return _translate(text, command)
+    return _translate(text, command, "stopped (STOP, Ctrl-C or `tactile-studio stage stop`)")

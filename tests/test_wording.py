@@ -45,3 +45,4 @@ def test_the_studio_says_press_unlock_and_the_cli_names_the_command():
     assert for_studio("homing lock: home(), or unlock() to move") == "homing lock: press Home, or press Unlock to move"
     assert for_studio("the stage is locked until unlock()") == "the stage is locked until you press Unlock"
     assert for_cli("lost; reconnect with unlock()") == "lost; run `tactile-studio stage unlock`"
+    assert for_studio("stopped by stop() at (1, 2, 3) mm") == "stopped by STOP at (1, 2, 3) mm"
