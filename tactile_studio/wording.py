@@ -26,11 +26,14 @@ _PHRASES = (
 STAGE_CALL = re.compile(r"\b(?:unlock|home|stop|cancel_jog)\(\)")  # what must never reach a person (tests look for it)
 
 
-_STOPPED_BY = re.compile(r"stopped by stop\(\)")  # a lock reason: who stopped it, not what to do
+# A lock reason says who stopped the machine, not what to do: "stopped by stop()", "stop() halted it".
+_STOPPED_BY = re.compile(r"stopped by stop\(\)")
+_STOP_HALTED = re.compile(r"\bstop\(\) halted")
 
 
 def _translate(text: str, remedy: Callable[[str], str], stopped_by: str) -> str:
     text = _STOPPED_BY.sub(stopped_by, text)
+    text = _STOP_HALTED.sub("a stop halted" if "Ctrl-C" in stopped_by else "STOP halted", text)
     for pattern, template in _PHRASES:
         text = pattern.sub(lambda m, t=template: t.format(*(remedy(g) for g in m.groups())), text)
     return re.sub(_CALL, lambda m: remedy(m.group(1)), text)
