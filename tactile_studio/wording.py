@@ -31,9 +31,9 @@ _STOPPED_BY = re.compile(r"stopped by stop\(\)")
 _STOP_HALTED = re.compile(r"\bstop\(\) halted")
 
 
-def _translate(text: str, remedy: Callable[[str], str], stopped_by: str) -> str:
+def _translate(text: str, remedy: Callable[[str], str], *, stopped_by: str, halted_by: str) -> str:
     text = _STOPPED_BY.sub(stopped_by, text)
-    text = _STOP_HALTED.sub("a stop halted" if "Ctrl-C" in stopped_by else "STOP halted", text)
+    text = _STOP_HALTED.sub(f"{halted_by} halted", text)
     for pattern, template in _PHRASES:
         text = pattern.sub(lambda m, t=template: t.format(*(remedy(g) for g in m.groups())), text)
     return re.sub(_CALL, lambda m: remedy(m.group(1)), text)
@@ -44,7 +44,7 @@ def for_studio(text: str) -> str:
     def press(name: str) -> str:
         button = BUTTONS[name]
         return button if name == "cancel_jog" else f"press {button}"
-    return _translate(text, press, "stopped by STOP")
+    return _translate(text, press, stopped_by="stopped by STOP", halted_by="STOP")
 
 
 def cli_command(action: str, rig: str | None = None) -> str:
@@ -60,4 +60,5 @@ def for_cli(text: str, rig: str | None = None) -> str:
         if name == "stop":
             return f"run `{cli_command('stop', rig)}`"
         return f"run `{cli_command(name, rig)}`"
-    return _translate(text, command, "stopped (STOP, Ctrl-C or `tactile-studio stage stop`)")
+    return _translate(text, command, stopped_by="stopped (STOP, Ctrl-C or `tactile-studio stage stop`)",
+                      halted_by="a stop")
