@@ -62,6 +62,7 @@ DEFAULT_CONTACT_DEVIATION = 6.0  # levels, as data collection's contact test
 KEYS = {"ArrowRight": "+X", "ArrowLeft": "-X", "ArrowUp": "+Y", "ArrowDown": "-Y", "PageUp": "+Z", "PageDown": "-Z"}
 KEY_NAMES = {"+X": "→", "-X": "←", "+Y": "↑", "-Y": "↓", "+Z": "PgUp", "-Z": "PgDn"}
 KEYS_STATUS_ID = "tactile-jog-keys-status"
+SHARED_NOTICE_S = 3.0  # a shared setting's change is announced to the other tabs at most this often
 
 
 def format_position(position_mm, stage_state: str) -> str:
@@ -247,6 +248,7 @@ class JogPanel:
         self.machine = MachineState("Idle")
         self._badge_html = ""
         self.moving_controls: list = []  # disabled while the machine is stopped (Locked, Alarm, Fault)
+        self._shared_noticed: dict[str, float] = {}  # setting -> when another tab was last told of a change
 
     def build_stop_bar(self, gui) -> None:
         self.stop = gui.add_button("STOP", color="red", icon="hand-stop",
@@ -348,10 +350,14 @@ class JogPanel:
             self.readout.content = text
 
     def _shared_changed(self, event, what: str, value: str) -> None:
-        """A tab changed a setting every tab shares: tell the others (a change by the server is not news)."""
-        if event.client_id is not None:
-            self.state.notify("Shared setting changed", f"another tab set {what} to {value}; every tab's jogs use it",
-                              "info", skip_client=event.client_id)
+        """A tab changed a setting every tab shares: tell the others (a change by the server is not news;
+        a slider dragged through many values is announced once per ``SHARED_NOTICE_S``)."""
+        now = time.monotonic()
+        if event.client_id is None or now - self._shared_noticed.get(what, -math.inf) < SHARED_NOTICE_S:
+            return
+        self._shared_noticed[what] = now
+        self.state.notify("Shared setting changed", f"another tab set {what} to {value}; every tab's jogs use it",
+                          "info", skip_client=event.client_id)
 
     def show_clients(self, count: int) -> None:
         """How many browser tabs are connected (the app calls this as they come and go)."""
