@@ -220,8 +220,12 @@ class Studio:
             review = ReviewPanel(gui, state)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
         # Every tab sees how many tabs are connected (they drive one machine and share its settings).
-        server.on_client_connect(lambda _: jog.show_clients(len(server.get_clients())))
-        server.on_client_disconnect(lambda _: jog.show_clients(len(server.get_clients())))  # already removed
+        def count_clients(_client) -> None:
+            if not self._stop.is_set():  # the server stopping disconnects everyone: nobody left to tell
+                jog.show_clients(len(server.get_clients()))  # a leaving client is already out of the list
+
+        server.on_client_connect(count_clients)
+        server.on_client_disconnect(count_clients)
 
     def _notify_all(self, title: str, body: str, level: str) -> None:
         self._notify_others(title, body, level, None)
