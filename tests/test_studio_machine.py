@@ -101,6 +101,7 @@ def test_a_grbl_alarm_is_an_alarm_in_plain_words_and_its_remedy_is_the_button(tm
             wait_until(lambda: state.machine(state.sample()).name == "Alarm", 5.0, "the alarm to show")
             machine = state.machine(state.sample())
             assert machine.detail.startswith("alarm 1: hard limit") and "press Unlock" in machine.remedy
+            assert "then Unlock or Home" in machine.detail and "$X" not in machine.detail  # the buttons, not GRBL's
             assert "ALARM:" not in machine.detail and "()" not in machine.sentence()
             before = np.array(stage.position_mm)
             state.post_move_by((1.0, 0.0, 0.0))

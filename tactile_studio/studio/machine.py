@@ -69,8 +69,11 @@ class MachineState:
 
 
 def plain_alarm(reason: str) -> str:
-    """GRBL's ``ALARM:1: hard limit...`` as ``alarm 1: hard limit...``, remedies in the studio's words."""
-    return for_studio(re.sub(r"ALARM:(\d+):?", r"alarm \1:", reason))
+    """GRBL's ``ALARM:1: hard limit...`` as ``alarm 1: hard limit...``, remedies in the studio's words
+    (GRBL's ``$X`` is the Unlock button, ``$H`` the Home button)."""
+    text = re.sub(r"ALARM:(\d+):?", r"alarm \1:", reason)
+    text = re.sub(r"\$X\b", "Unlock", re.sub(r"\$H\b", "Home", text))
+    return for_studio(text)
 
 
 def machine_state(stage_state: str, *, activity: str | None = None, owner: str | None = None,
