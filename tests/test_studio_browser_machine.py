@@ -18,7 +18,7 @@ from tests.test_studio_browser import ARTIFACTS  # noqa: E402
 
 WAIT_MS = 30_000
 HIDE_SCENE = "canvas { display: none !important }"  # the 3D view: software WebGL starves the page's timers here
-MOVING = ("+X", "-X", "+Y", "-Y", "+Z", "-Z", "Lower until contact", "Go to", "Home")
+MOVING = ("+X", "-X", "+Y", "-Y", "+Z", "-Z", "Lower until contact", "Go to", "Home")  # Home: off when Locked
 
 
 @pytest.fixture(scope="module")

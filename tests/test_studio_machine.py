@@ -110,3 +110,29 @@ def test_a_grbl_alarm_is_an_alarm_in_plain_words_and_its_remedy_is_the_button(tm
             np.testing.assert_allclose(stage.position_mm, before, atol=1e-6)
         finally:
             state.close()
+
+
+class _Handle:
+    """A stand-in for a viser handle: what the jog panel sets on it."""
+
+    disabled = False
+    visible = True
+    content = ""
+
+
+def test_a_stop_disables_the_moving_controls_and_an_alarm_leaves_home_on():
+    from types import SimpleNamespace
+
+    from tactile_studio.studio.jog import JogPanel
+
+    panel = JogPanel(SimpleNamespace(stops=StopHistory()))
+    panel.badge, panel.stopped_note, panel.home = _Handle(), _Handle(), _Handle()
+    panel.moving_controls = [_Handle(), _Handle()]
+    panel.show_machine(machine_state("locked", stop_reason="STOP was pressed"))
+    assert all(c.disabled for c in panel.moving_controls) and panel.home.disabled
+    assert panel.stopped_note.visible and "Press Unlock to move again" in panel.stopped_note.content
+    panel.show_machine(machine_state("locked", lock_reason="ALARM:1: hard limit", controller="Alarm"))
+    assert all(c.disabled for c in panel.moving_controls) and not panel.home.disabled  # $H is a way out of an alarm
+    panel.show_machine(machine_state("idle"))
+    assert not any(c.disabled for c in panel.moving_controls) and not panel.home.disabled
+    assert not panel.stopped_note.visible

@@ -301,7 +301,8 @@ class JogPanel:
         go.on_click(lambda _: state.post_move_to(self.target.value))
         home = gui.add_button("Home", icon="home", hint="lift to the top, then go above the object's start")
         home.on_click(lambda _: state.post_home())
-        self.moving_controls += [lower, go, home]
+        self.moving_controls += [lower, go]
+        self.home = home  # off while Locked or in Fault; on in an Alarm, where GRBL's $H is the other way out
         gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step past "
                          "the edge stops at the edge; a target outside the box is refused. Every manual move stops "
                          "at the contact guard's force limit (or image limit).</small>")
@@ -382,6 +383,8 @@ class JogPanel:
         if machine.stopped != self.machine.stopped or machine.sentence() != self.machine.sentence():
             for control in self.moving_controls:
                 control.disabled = machine.stopped
+            if hasattr(self, "home"):
+                self.home.disabled = machine.stopped and machine.name != "Alarm"
             if hasattr(self, "stopped_note"):  # the Jog tab is built
                 self.stopped_note.content = (f"**Jog and Go to are off**: {machine.sentence()}" if machine.stopped
                                              else "")

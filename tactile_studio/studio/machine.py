@@ -14,7 +14,7 @@ Idle    nothing moves; every control works
 Jog     a manual jog, step or "lower until contact" is moving it
 Run     a go-to, homing, or a job has the machine
 Hold    STOP is halting it (a feed hold ramping down)
-Alarm   the controller raised an alarm (a limit switch, a reset)     press Unlock
+Alarm   the controller raised an alarm (a limit switch, a reset)     press Unlock (or Home)
 Locked  STOP was pressed, or a move was stopped short                press Unlock
 Fault   the rig is disconnected (a lost port, a job's reopen failed)  press Unlock (reconnects)
 ======  ===========================================================  =====================
@@ -33,7 +33,7 @@ from tactile_studio.wording import for_studio
 STATES = ("Idle", "Jog", "Run", "Hold", "Alarm", "Locked", "Fault")
 COLOURS = {"Idle": "#2b8a3e", "Jog": "#1971c2", "Run": "#1971c2", "Hold": "#e8590c", "Alarm": "#c92a2a",
            "Locked": "#c92a2a", "Fault": "#862e9c"}
-STOPPED_STATES = ("Alarm", "Locked", "Fault")  # jog, go-to, lower and home are disabled in these
+STOPPED_STATES = ("Alarm", "Locked", "Fault")  # jog, go-to and lower are disabled in these (home: not in Alarm)
 BADGE_ID = "tactile-machine-state"
 HISTORY_LENGTH = 5
 JOG_KINDS = ("jog", "move_by", "lower")  # the motion worker's commands that are jogs
