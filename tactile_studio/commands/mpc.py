@@ -13,9 +13,10 @@ import sys
 import threading
 from pathlib import Path
 
+from tactile_studio.commands import LazyChoices
 from tactile_studio.commands.sigint import on_ctrl_c
-from tactile_studio.control.registry import ALL_CONTROLLERS
 from tactile_studio.errors import ConfigError
+from tactile_studio.wording import for_cli
 
 
 class _PlannerDefaults(argparse.HelpFormatter):
@@ -46,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--goal", type=Path, required=True, help="goal image (PNG), native or 64x48")
     p.add_argument("--model", default=None,
                    help="predictor: a bundled name (ball, stick, die) or a checkpoint path (default: the rig's task)")
-    p.add_argument("--controller", choices=ALL_CONTROLLERS, default="mpc",
+    p.add_argument("--controller", choices=LazyChoices("tactile_studio.control.registry", "ALL_CONTROLLERS"),
+                   default="mpc", metavar="CONTROLLER",
                    help="mpc (default; the paper's planner), mpc_plus (with gradient refinement, an effort penalty "
                    "and offset correction, not in the paper), centroid (the paper's fixed-step baseline), "
                    "centroid_p (proportional centroid controller, not in the paper) or oracle (simulated rigs: "
@@ -152,11 +154,12 @@ def run(args: argparse.Namespace) -> int:
         end = record.info.get("end_position_mm")
         where = (f"the sensor was lifted to z {end[2]:.2f} mm" if end is not None
                  else "the sensor could not be lifted: check the machine")
-        print(f"the run failed after {record.steps} of {args.steps} steps: {record.info['failed']}; {where}; "
+        print(f"the run failed after {record.steps} of {args.steps} steps: {for_cli(record.info['failed'], args.rig)}; "
+              f"{where}; "
               f"the steps so far are in {out}", file=sys.stderr)
         return 1
     if record.info.get("stopped"):
-        print(f"the stage stopped the run: {record.info['stopped']}", file=sys.stderr)
+        print(f"the stage stopped the run: {for_cli(record.info['stopped'], args.rig)}", file=sys.stderr)
         return 1
     if record.info.get("cancelled"):
         print(f"cancelled after {record.steps} of {args.steps} steps", file=sys.stderr)

@@ -18,10 +18,9 @@ import logging
 import sys
 import threading
 
-import numpy as np
-
 from tactile_studio.commands.sigint import on_ctrl_c
 from tactile_studio.errors import StageAlarmError
+from tactile_studio.wording import cli_command, for_cli
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,16 +39,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         jog.add_argument(axis, type=float, metavar=axis.upper(), help=f"{axis[1]} move, mm")
     actions.add_parser("home", help="run the machine's homing cycle ($H)")
     actions.add_parser("unlock", help="clear a stop or alarm: reconnect a lost port, reset where GRBL needs it, $X")
-    actions.add_parser("stop", help="emergency stop: feed hold, reset only where needed; locked until unlock")
+    actions.add_parser("stop", help="emergency stop of a moving machine: feed hold, reset only where needed; "
+                       "locked until unlock (an idle machine is left idle, sent nothing)")
     p.set_defaults(func=run)
 
 
 def _fmt(vec) -> str:
-    return "(" + ", ".join(f"{v:.3f}" for v in np.asarray(vec, dtype=float)) + ") mm"
+    return "(" + ", ".join(f"{float(v):.3f}" for v in vec) + ") mm"
 
 
 def _print_status(stage, spec: str) -> None:
     limits = stage.limits
+    words = lambda text: for_cli(str(text), spec)  # noqa: E731
     print(f"rig:      {spec}")
     print(f"state:    {stage.state}")
     print(f"position: {_fmt(stage.position_mm)}")
@@ -58,9 +59,9 @@ def _print_status(stage, spec: str) -> None:
     if callable(info):
         facts = info()
         if "position check" in facts:
-            print(f"WARNING: {facts['position check']}")
+            print(f"WARNING: {words(facts['position check'])}")
         for key, value in facts.items():
-            print(f"{key}: {value}")
+            print(f"{key}: {words(value)}")
 
 
 def _open(spec: str, whole_rig: bool):
@@ -126,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
             if stopper.requested:
                 stopper.wait()
                 print(f"stopped by Ctrl-C at {_fmt(stage.position_mm)}; state {stage.state} (run "
-                      f"`tactile-studio stage --rig {args.rig} unlock` to move again)", file=sys.stderr)
+                      f"`{cli_command('unlock', args.rig)}` to move again)", file=sys.stderr)
                 return 130
             print(f"at {_fmt(stage.position_mm)}")
         elif args.action == "home":
@@ -140,8 +141,11 @@ def run(args: argparse.Namespace) -> int:
             stage.unlock()
             print(f"unlocked; state {stage.state}, at {_fmt(stage.position_mm)}")
         elif args.action == "stop":
-            stage.stop()
-            print(f"stopped; state {stage.state} (run `tactile-studio stage --rig {args.rig} unlock` to move again)")
+            if stage.state == "idle":  # at rest: a feed hold (or a reset) would only lock it, for nothing
+                print(f"nothing to stop: the machine is idle and was sent nothing; at {_fmt(stage.position_mm)}")
+            else:
+                stage.stop()
+                print(f"stopped; state {stage.state} (run `{cli_command('unlock', args.rig)}` to move again)")
     finally:
         close()
     return 0

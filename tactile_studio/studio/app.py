@@ -39,6 +39,13 @@ log = logging.getLogger(__name__)
 LOOPBACK_NAMES = ("localhost",)
 TRUTH_EVERY = 3  # the simulator's object pose (for the 3D view) every 3rd frame: ~10 Hz
 NOTIFY_COLORS = {"error": "red", "warning": "yellow", "success": "green", "info": "blue"}
+# The page's only style rules. viser's toasts (Mantine notifications, z-index 400) sit above its
+# image modal (200) and covered the enlarged picture: while a modal is open they go under it.
+# A long modal title wraps instead of running out of its header.
+STUDIO_CSS = """
+body:has(.mantine-Modal-content) .mantine-Notifications-root { z-index: 150 !important; }
+.mantine-Modal-title { white-space: normal; overflow-wrap: anywhere; }
+"""
 
 
 class PortBusyError(TactileStudioError, OSError):
@@ -181,11 +188,12 @@ class Studio:
         state = StudioState(rig, self.config.workspace)
         runner = JobRunner(state.hardware, after_failure=lambda job: state.lift_clear())
         state.cancel_jobs = runner.cancel
-        state.set_notify_sink(self._notify_all)
+        state.set_notify_sink(self._notify_all, self._notify_others)
         self.state, self.runner = state, runner
         gui = server.gui
         gui.configure_theme(control_width="large", show_logo=False, show_share_button=False)
         gui.add_markdown(f"**tactile-studio** &nbsp; rig `{state.spec}` &nbsp; workspace `{state.workspace}`")
+        gui.add_html(f"<style>{STUDIO_CSS}</style>")  # innerHTML applies a style element (it runs no script)
         warning = host_warning(self.config.host)
         for text in ([warning] if warning else []) + [f"WARNING: {w}" for w in getattr(rig, "warnings", [])]:
             gui.add_markdown(f"**{text}**")
@@ -211,11 +219,23 @@ class Studio:
         with tabs.add_tab("Review", "movie"):
             review = ReviewPanel(gui, state)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
+        # Every tab sees how many tabs are connected (they drive one machine and share its settings).
+        def count_clients(_client) -> None:
+            if not self._stop.is_set():  # the server stopping disconnects everyone: nobody left to tell
+                jog.show_clients(len(server.get_clients()))  # a leaving client is already out of the list
+
+        server.on_client_connect(count_clients)
+        server.on_client_disconnect(count_clients)
 
     def _notify_all(self, title: str, body: str, level: str) -> None:
+        self._notify_others(title, body, level, None)
+
+    def _notify_others(self, title: str, body: str, level: str, skip_client: int | None) -> None:
         if self.server is None:
             return
-        for client in self.server.get_clients().values():
+        for client_id, client in self.server.get_clients().items():
+            if client_id == skip_client:
+                continue
             try:
                 client.add_notification(title, body, color=NOTIFY_COLORS.get(level), with_close_button=True,
                                         auto_close_seconds=10.0 if level == "error" else 5.0)

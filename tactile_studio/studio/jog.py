@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.rig.guard_config import DEFAULT_MAX_FORCE_N
+from tactile_studio.studio.machine import MachineState, badge_html
 from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
 from tactile_studio.studio.state import Sample, StudioState
 
@@ -61,6 +62,7 @@ DEFAULT_CONTACT_DEVIATION = 6.0  # levels, as data collection's contact test
 KEYS = {"ArrowRight": "+X", "ArrowLeft": "-X", "ArrowUp": "+Y", "ArrowDown": "-Y", "PageUp": "+Z", "PageDown": "-Z"}
 KEY_NAMES = {"+X": "→", "-X": "←", "+Y": "↑", "-Y": "↓", "+Z": "PgUp", "-Z": "PgDn"}
 KEYS_STATUS_ID = "tactile-jog-keys-status"
+SHARED_NOTICE_S = 3.0  # a shared setting's change is announced to the other tabs at most this often
 
 
 def format_position(position_mm, stage_state: str) -> str:
@@ -70,6 +72,19 @@ def format_position(position_mm, stage_state: str) -> str:
     x, y, z = (float(v) + 0.0 for v in np.round(np.asarray(position_mm, dtype=float), 3))  # no "-0.000"
     state = "**LOCKED**: press Unlock" if stage_state == "locked" else stage_state
     return f"**Position:** x {x:.3f} &nbsp; y {y:.3f} &nbsp; z {z:.3f} mm ({state})"
+
+
+def clients_text(count: int) -> str:
+    """The line under the readout: how many tabs watch (and may drive) the machine, and what they share."""
+    if count <= 1:
+        return "<small>1 browser tab connected</small>" if count == 1 else "<small>no browser tab connected</small>"
+    return (f"<small>**{count} browser tabs connected**: they drive one machine and share the step, feed and "
+            "go-to target (a change in one shows in all)</small>")
+
+
+def _rounded(position_mm) -> tuple[float, float, float]:
+    """A position for the go-to fields, to the micrometre (no "-0.0")."""
+    return tuple(round(float(v), 3) + 0.0 for v in position_mm)  # type: ignore[return-value]
 
 
 # -- press and release ---------------------------------------------------------------------------
@@ -165,7 +180,7 @@ KEYBOARD_JS = """
     const ownKeys = (el) => !!(el && el.closest && (el.isContentEditable || el.closest(
       "input, textarea, select, [role=slider], [role=combobox], [role=listbox], [role=option], [role=menuitem]")));
     const button = (label) => [...document.querySelectorAll("button")].find(
-      (b) => b.textContent.trim() === label && b.getClientRects().length > 0 && !b.disabled);
+      (b) => b.textContent.trim() === label && b.getClientRects().length > 0);
     // viser's button starts its hold messages on pointerdown and stops them on pointerup;
     // the pointer id is made up, so its setPointerCapture fails harmlessly (it catches that).
     const pointer = (b, type) => b.dispatchEvent(new PointerEvent(type, {
@@ -181,6 +196,7 @@ KEYBOARD_JS = """
       if (overScene || inScene(document.activeElement) || ownKeys(e.target)) return;
       const b = button(label);
       if (!b) { say("Keyboard jogging: open the Jog tab (its buttons are not on screen)", false); return; }
+      if (b.disabled) { swallow(e); say("Keyboard jogging is off while the machine is stopped: press Unlock", false); return; }
       swallow(e);
       say("Keyboard jogging is on", true);
       held.set(e.code, b);
@@ -229,6 +245,10 @@ class JogPanel:
         self.presses = PressTracker(self._start_jog, self._step)
         self._readout_text = ""
         self._last_readout_s = 0.0
+        self.machine = MachineState("Idle")
+        self._badge_html = ""
+        self.moving_controls: list = []  # disabled while the machine is stopped (Locked, Alarm, Fault)
+        self._shared_noticed: dict[str, float] = {}  # setting -> when another tab was last told of a change
 
     def build_stop_bar(self, gui) -> None:
         self.stop = gui.add_button("STOP", color="red", icon="hand-stop",
@@ -236,14 +256,20 @@ class JogPanel:
         self.stop.on_click(lambda _: self.state.emergency_stop())
         self.unlock = gui.add_button("Unlock", icon="lock-open", hint="clear a stop or alarm")
         self.unlock.on_click(lambda _: self.state.post_unlock())
+        self.badge = gui.add_html(badge_html(self.machine, []))
         self.readout = gui.add_markdown(format_position(None, "starting"))
+        self.clients = gui.add_markdown(clients_text(0))
 
     def build(self, gui) -> None:
         state = self.state
-        self.step = gui.add_dropdown("Step (mm)", STEPS_MM, initial_value=DEFAULT_STEP_MM)
+        self.step = gui.add_dropdown("Step (mm)", STEPS_MM, initial_value=DEFAULT_STEP_MM,
+                                     hint="shared by every tab: a change here shows (and is announced) in all")
         max_feed = max(FEED_MIN_MM_MIN + 10.0, math.floor(state.stage_max_feed_mm_min() / 10.0) * 10.0)
         self.feed = gui.add_slider("Feed (mm/min)", min=FEED_MIN_MM_MIN, max=max_feed, step=10.0,
-                                   initial_value=min(DEFAULT_FEED_MM_MIN, max_feed))
+                                   initial_value=min(DEFAULT_FEED_MM_MIN, max_feed),
+                                   hint="shared by every tab: a change here shows (and is announced) in all")
+        self.step.on_update(lambda event: self._shared_changed(event, "the step", f"{self.step.value} mm"))
+        self.feed.on_update(lambda event: self._shared_changed(event, "the feed", f"{self.feed.value:g} mm/min"))
         for axis in AXES:
             for sign in ("+", "-"):
                 label = f"{sign}{axis}"
@@ -251,6 +277,7 @@ class JogPanel:
                 button = gui.add_button(label, hint=f"{what} (key {KEY_NAMES[label]}): tap for a step, hold to jog")
                 button.on_hold(self._hold_callback(label), callback_hz=HOLD_HZ)
                 button.on_click(self._release_callback(label))
+                self.moving_controls.append(button)
         gui.add_html(keyboard_html())
         if state.measures_force():
             self.contact = gui.add_number("Contact force (N)", initial_value=DEFAULT_CONTACT_FORCE_N, min=0.01,
@@ -261,17 +288,24 @@ class JogPanel:
         lower = gui.add_button("Lower until contact", icon="arrow-bar-to-down",
                                hint="move down slowly until the contact test says touching, then stop (STOP halts it)")
         lower.on_click(lambda _: self._lower())
+        self.stopped_note = gui.add_markdown("", visible=False)
         limits = state.limits
-        start = state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3))
-        self.target = gui.add_vector3("Target (mm)", tuple(float(v) for v in start), min=tuple(limits.lower),
-                                      max=tuple(limits.upper), step=0.1)
+        here = state.sample().position_mm
+        start = here if here is not None else (state.start_mm if state.start_mm is not None else limits.clip(np.zeros(3)))
+        # No min/max on the fields: the browser would clamp a typed 50 to the edge and the
+        # server would go there; the server refuses a target outside the box instead.
+        self.target = gui.add_vector3("Target (mm)", _rounded(start), step=0.001,
+                                      hint="starts at, and follows while idle, where the stage is")
+        self._target_synced = self.target.value
         go = gui.add_button("Go to", icon="target")
         go.on_click(lambda _: state.post_move_to(self.target.value))
         home = gui.add_button("Home", icon="home", hint="lift to the top, then go above the object's start")
         home.on_click(lambda _: state.post_home())
-        gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step or "
-                         "target past the edge stops at the edge. Every manual move stops at the contact guard's "
-                         "force limit (or image limit).</small>")
+        self.moving_controls += [lower, go]
+        self.home = home  # off while Locked or in Fault; on in an Alarm, where GRBL's $H is the other way out
+        gui.add_markdown(f"<small>Travel: x {limits.x_mm}, y {limits.y_mm}, z {limits.z_mm} mm; a step past "
+                         "the edge stops at the edge; a target outside the box is refused. Every manual move stops "
+                         "at the contact guard's force limit (or image limit).</small>")
 
     # -- GUI callbacks: record and post, never block (they run on viser's event loop) ----------
     def _hold_callback(self, label: str):
@@ -309,7 +343,50 @@ class JogPanel:
         if now - self._last_readout_s < 0.1:
             return
         self._last_readout_s = now
+        self.show_machine(self.state.machine(sample))
+        self._follow(sample)
         text = format_position(sample.position_mm, sample.stage_state)
         if text != self._readout_text:
             self._readout_text = text
             self.readout.content = text
+
+    def _shared_changed(self, event, what: str, value: str) -> None:
+        """A tab changed a setting every tab shares: tell the others (a change by the server is not news;
+        a slider dragged through many values is announced once per ``SHARED_NOTICE_S``)."""
+        now = time.monotonic()
+        if event.client_id is None or now - self._shared_noticed.get(what, -math.inf) < SHARED_NOTICE_S:
+            return
+        self._shared_noticed[what] = now
+        self.state.notify("Shared setting changed", f"another tab set {what} to {value}; every tab's jogs use it",
+                          "info", skip_client=event.client_id)
+
+    def show_clients(self, count: int) -> None:
+        """How many browser tabs are connected (the app calls this as they come and go)."""
+        self.clients.content = clients_text(count)
+
+    def _follow(self, sample: Sample) -> None:
+        """The go-to fields follow the stage while it is idle and has moved since they were last set
+        (a value typed into them stays until the stage moves)."""
+        if not hasattr(self, "target") or sample.position_mm is None or self.machine.name != "Idle":
+            return
+        here = _rounded(sample.position_mm)
+        if here != self._target_synced:
+            self._target_synced = here
+            self.target.value = here
+
+    def show_machine(self, machine: MachineState) -> None:
+        """The badge, and the moving controls enabled or disabled to match (only what changed is sent)."""
+        content = badge_html(machine, self.state.stops.entries)
+        if content != self._badge_html:
+            self._badge_html = content
+            self.badge.content = content
+        if machine.stopped != self.machine.stopped or machine.sentence() != self.machine.sentence():
+            for control in self.moving_controls:
+                control.disabled = machine.stopped
+            if hasattr(self, "home"):
+                self.home.disabled = machine.stopped and machine.name != "Alarm"
+            if hasattr(self, "stopped_note"):  # the Jog tab is built
+                self.stopped_note.content = (f"**Jog and Go to are off**: {machine.sentence()}" if machine.stopped
+                                             else "")
+                self.stopped_note.visible = machine.stopped
+        self.machine = machine

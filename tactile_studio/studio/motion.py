@@ -31,11 +31,35 @@ from tactile_studio.rig.guard import GuardedStage
 
 log = logging.getLogger(__name__)
 
+
+def driver_of(stage):
+    """The driver under any wrappers (the contact guard keeps the stage it guards as ``.stage``)."""
+    while hasattr(stage, "stage"):
+        stage = stage.stage
+    return stage
+
 JOG_OWNER = "jog"
+MOVES = ("move_by", "move_to", "jog", "lower")  # refused while the stage is locked
 MAX_PENDING_MOVES = 3  # clicks beyond this while the stage is busy are dropped, not queued up
 # A continuous jog stops by itself when no "still held" message came for this long: a lost
 # release (a closed tab, a dropped message, a stalled connection) never leaves the stage running.
 JOG_DEADMAN_S = 0.5
+
+
+def outside_box(limits, target_mm) -> str:
+    """Which coordinates of ``target_mm`` lie outside ``limits``, in words ("" when it is inside):
+    ``x 50 is above the box's 14; y -50 is below its -14 (box x -14..14, y -14..14, z 4.5..30 mm)``."""
+    out = []
+    for i, axis in enumerate(AXES):
+        lo, hi = getattr(limits, f"{axis}_mm")
+        if target_mm[i] > hi:
+            out.append(f"{axis} {target_mm[i]:g} is above the box's {hi:g}")
+        elif target_mm[i] < lo:
+            out.append(f"{axis} {target_mm[i]:g} is below the box's {lo:g}")
+    if not out:
+        return ""
+    box = ", ".join(f"{a} {getattr(limits, f'{a}_mm')[0]:g}..{getattr(limits, f'{a}_mm')[1]:g}" for a in AXES)
+    return f"{'; '.join(out)} (box {box} mm)"
 
 
 class HardwareBusyError(TactileStudioError, RuntimeError):
@@ -209,11 +233,17 @@ class MotionWorker:
                         raise HardwareBusyError(self.why_no_rig())
                     raise DeviceNotConnectedError(self.why_no_rig())
                 stage = rig.stage
+                if kind in MOVES and stage.state == "locked":
+                    # Said before any travel-box check: a locked stage at the edge is locked, not at a limit.
+                    reason = getattr(driver_of(stage), "lock_reason", None) or self._stop_reason or "it was stopped"
+                    self.notify("Locked", f"the stage is locked ({reason}); press Unlock to move again", "warning")
+                    return
+                self._activity = kind
                 if kind == "move_by":
                     here = np.asarray(stage.position_mm, dtype=float)
                     self._clamped_move(rig, here + finite_vector(args, "move"), "step")
                 elif kind == "move_to":
-                    self._clamped_move(rig, finite_vector(args, "target"), "target")
+                    self._go_to(rig, finite_vector(args, "target"))
                 elif kind == "jog":
                     self._run_jog(rig, *args)
                 elif kind == "lower":
@@ -227,10 +257,12 @@ class MotionWorker:
                         log.warning("unlock failed (%s): reopening the rig", exc)
                         self._reconnect(rig)
                         return
+                    self._stop_reason = None
                     self.notify("Unlocked", "the stage accepts moves again", "success")
         except NotImplementedError:
             self.notify("No homing", "this stage has no homing cycle", "warning")
         except StageInterruptedError as exc:  # a hold, a cancel or an alarm ended the move short
+            self._stop_reason = f"a move stopped short ({exc.reason})" if exc.reason else "a move stopped short"
             self.notify("Stopped short", f"{exc}. Press Unlock to move again", "error")
         except TactileStudioError as exc:
             self.notify("Stage", str(exc), "warning")
@@ -238,8 +270,20 @@ class MotionWorker:
             log.exception("stage command %s failed", kind)
             self.notify("Stage error", f"{exc.__class__.__name__}: {exc}", "error")
         finally:
+            self._activity = None
             if kind in ("jog", "lower"):
                 self._jog_done(args[0])
+
+    def _go_to(self, rig: Rig, target_mm: np.ndarray) -> None:
+        """Go to: a target outside the travel box is refused whole (GRBL answers such a target with
+        error:15), never clamped, so the machine never goes somewhere nobody typed."""
+        problem = outside_box(rig.stage.limits, target_mm)
+        if problem:
+            shown = ", ".join(f"{v:g}" for v in target_mm)
+            self.notify("Target refused", f"Go to ({shown}) mm is outside the travel box: {problem}. Nothing moved "
+                        "(GRBL refuses such a target too: error:15)", "warning")
+            return
+        self._clamped_move(rig, target_mm, "target")
 
     def _clamped_move(self, rig: Rig, target_mm: np.ndarray, what: str) -> None:
         """A guarded move to ``target_mm``, clamped to the travel box (with a notice), never refused for it."""
