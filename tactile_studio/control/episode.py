@@ -7,7 +7,10 @@ answer is clipped to the task's action bounds, to the travel box, and to the z w
 around first contact (a ceiling above it, where the finger is off the object, and a floor below it), and sent
 through the contact guard: a run may lift off and press again. These are the same rules as
 :mod:`tactile_studio.data.collect`: both configs are a
-:class:`~tactile_studio.rig.contact.ContactProtocol`.
+:class:`~tactile_studio.rig.contact.ContactProtocol`. The record says where the run started
+(:func:`~tactile_studio.control.records.start_metrics`: its distance to the goal at the first
+observation, by the final metric's own formula) and how often the travel box held an action
+(:func:`~tactile_studio.control.records.edge_held`), so runs can be compared fairly.
 
 Cancel, STOP and failures are handled here, so the CLI's Ctrl-C and the studio's Cancel behave
 the same: every move first checks the cancel event, a cancelled run lifts the sensor and
@@ -27,7 +30,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from tactile_studio.control import Controller, ControlStep, Observation
-from tactile_studio.control.records import RunRecord, final_metrics, truth_dict
+from tactile_studio.control.records import RunRecord, edge_held, final_metrics, start_metrics, truth_dict
 from tactile_studio.errors import ConfigError, StageAlarmError, TactileStudioError
 from tactile_studio.rig.base import MODEL_SIZE, Rig, lift, lift_after_failure
 from tactile_studio.rig.contact import ContactProtocol, ZWindow, guarded_stage, in_contact, press_to_contact
@@ -107,6 +110,7 @@ class RigSession:
         self.background = rig.sensor.background()
         self.commanded = np.asarray(self.stage.position_mm, dtype=float)
         self.window: ZWindow | None = None
+        self.edge_clip_mm = np.zeros(3)  # (3,) mm the travel box cut off the last move's target
 
     def in_contact(self, frame: np.ndarray | None = None) -> bool:
         return in_contact(self.rig, self.background, self.cfg, frame)
@@ -151,7 +155,9 @@ class RigSession:
         if self.window is None:
             raise ConfigError("start() the session before moving it")
         action = np.clip(np.asarray(action_mm, dtype=float).reshape(3), -self.cfg.bounds_mm, self.cfg.bounds_mm)
-        target = self.stage.limits.clip(self.commanded + action)
+        wanted = self.commanded + action
+        target = self.stage.limits.clip(wanted)
+        self.edge_clip_mm = wanted - target  # what the travel box cut off this action (records.edge_held)
         target[2] = self.window.clip(target[2])
         target = self.stage.move_to_holding_depth(*target)  # the guard may refuse the downward part
         executed = target - self.commanded
@@ -202,7 +208,7 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
     cfg = config or RunConfig()
     session = RigSession(rig, cfg, cancel=cancel)
     frames, natives, positions, truths, forces = [], [], [], [], []
-    executed_all, commanded_all, answers = [], [], []
+    executed_all, commanded_all, answers, edge_clips = [], [], [], []
 
     def observe() -> np.ndarray:  # all or nothing: a failure part-way leaves the lists as they were
         frame = rig.sensor.read()
@@ -251,6 +257,7 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
             break
         commanded_all.append(np.asarray(answer.action_mm, dtype=np.float32).reshape(3))
         executed_all.append(executed.astype(np.float32))
+        edge_clips.append(np.asarray(session.edge_clip_mm, dtype=np.float32))
         answers.append(answer)
         if progress is not None:
             progress(step, answer, before)
@@ -262,8 +269,11 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         session.lift()
         end_mm = np.asarray(session.stage.position_mm, dtype=float)
     arrays = _arrays(frames, natives, positions, truths, forces, executed_all, commanded_all, answers)
+    arrays["edge_clip_mm"] = np.asarray(edge_clips, dtype=np.float32).reshape(len(answers), 3)
     goal_model = to_model_image(np.asarray(goal), MODEL_SIZE)
     metrics = final_metrics(goal, frames[-1], goal_truth, final_truth)
+    metrics["start"] = start_metrics(goal, frames[0], goal_truth, truths[0], positions[0])
+    metrics["edge_held"] = edge_held(arrays["edge_clip_mm"])
     replan = arrays["replan_s"][arrays["planned"]] if arrays["planned"].any() else arrays["replan_s"]
     info = {"run_s": time.perf_counter() - t_start, "cancelled": cancelled, "config": asdict(cfg),
             "replan_s_median": float(np.median(replan)) if replan.size else None}
@@ -273,6 +283,8 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         info["failed"] = failed
     if end_mm is not None:
         info["end_position_mm"] = [float(v) for v in end_mm]
+    limits = session.stage.limits
+    info["travel_mm"] = {"x": list(limits.x_mm), "y": list(limits.y_mm), "z": list(limits.z_mm)}
     return RunRecord(controller=controller.name, rig=rig.spec, task=rig.task, goal=np.asarray(goal),
                      goal_model=goal_model, arrays=arrays, goal_truth=goal_truth, metrics=metrics, info=info)
 

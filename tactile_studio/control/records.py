@@ -12,6 +12,8 @@ known), and how it is written and read back. A run directory, written whole or n
                     commanded_mm (N, 3), positions_mm (N+1, 3), costs (N,) NaN = none,
                     replan_s (N,), planned (N,) bool (the step ran the planner),
                     truth_centroid_mm (N+1, 2) NaN = none, force_n (N+1,) NaN = unknown,
+                    edge_clip_mm (N, 3) what the travel box cut off each action's target
+                    (runs before issue 25 lack it),
                     MPC only: plans_mm (N, H, 3) NaN = no plan, predictions (N, H, h, w, 3) uint8
 
 Files go through the leaves :mod:`tactile_studio.fileio` and :mod:`tactile_studio.imageio`.
@@ -119,6 +121,48 @@ def final_metrics(goal: np.ndarray, final: np.ndarray, goal_truth: dict | None, 
             out["success"] = bool(final_truth.get("die_top_face") == goal_truth["die_top_face"])
         out["final_truth"] = final_truth
     return out
+
+
+def start_metrics(goal: np.ndarray, first: np.ndarray, goal_truth: dict | None, start_truth: dict | None,
+                  position_mm) -> dict:
+    """Where a run started, scored as its end is (:func:`final_metrics`' formulas on the first observation).
+
+    ``l2_mm``: the true centroids' distance at the start (None without the simulator's truth, or
+    without contact: then compare ``mse``, the start image's MSE to the goal, as the final MSE is
+    compared); ``truth``: the start's :func:`truth_dict`; ``position_mm``: the stage there; for
+    the die, ``goal_on_start_face``: the goal's face was already on top when the run began (its
+    success then says nothing of the controller).
+    """
+    out: dict = {"l2_mm": centroid_l2_mm(goal_truth, start_truth), "mse": image_mse(goal, first),
+                 "truth": start_truth, "position_mm": [float(v) for v in np.asarray(position_mm).reshape(-1)]}
+    goal_face = (goal_truth or {}).get("die_top_face")
+    start_face = (start_truth or {}).get("die_top_face")
+    if goal_face is not None and start_face is not None:
+        out["goal_on_start_face"] = bool(goal_face == start_face)
+    return out
+
+
+EDGE_HELD_MM = 0.05  # an action is held at the travel edge when the box cuts more than this off its target
+
+
+def edge_held(edge_clip_mm: np.ndarray) -> dict:
+    """How many of a run's actions the travel box held back: ``steps`` (any axis cut by more than
+    :data:`EDGE_HELD_MM`), per axis ``x``/``y``/``z``, and ``of`` (the actions).
+
+    Args:
+        edge_clip_mm: (N, 3) the target the action asked for minus the target inside the box, mm.
+    """
+    clip = np.abs(np.asarray(edge_clip_mm, dtype=float).reshape(-1, 3)) > EDGE_HELD_MM  # (N, 3)
+    return {"steps": int(clip.any(axis=1).sum()), "of": int(clip.shape[0]),
+            **{axis: int(n) for axis, n in zip("xyz", clip.sum(axis=0), strict=True)}, "threshold_mm": EDGE_HELD_MM}
+
+
+def edge_note(held: dict | None) -> str | None:
+    """``13 of 20 actions held at the travel edge (y 13)``, or None when none was (or not recorded)."""
+    if not isinstance(held, dict) or not isinstance(held.get("steps"), int) or held["steps"] <= 0:
+        return None
+    axes = ", ".join(f"{a} {held[a]}" for a in "xyz" if isinstance(held.get(a), int) and held[a] > 0)
+    return f"{held['steps']} of {held.get('of', '?')} actions held at the travel edge" + (f" ({axes})" if axes else "")
 
 
 def _write(path: Path, data: bytes) -> None:

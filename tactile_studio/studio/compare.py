@@ -1,10 +1,14 @@
 """Runs in task units, and runs toward the same goal side by side (the Review tab's run views).
 
 A :class:`RunRow` is what a list needs of a run: its controller, its goal's name and
-fingerprint, its final L2 in mm, image MSE and die success, read from ``run.json`` (and the
+fingerprint, where it started and ended (L2 in mm, image MSE), die success, the actions the
+travel box held and its seed, read from ``run.json`` (and the
 48x64 ``goal_model.png`` for runs that did not record their goal's fingerprint: the CLI's
 and the benchmark's). Runs are grouped by the fingerprint (:func:`group_runs`), so two runs
-toward the same goal image are compared whatever the goal is called now.
+toward the same goal image are compared whatever the goal is called now. The table says where
+a comparison is unfair (:func:`fairness_notes`): runs that started at different distances, a
+die goal that was the start face, actions held at the travel edge. A run recorded before the
+start and the edge were recorded shows them blank.
 
 Every number here comes from the run's own record: the final metrics were computed by
 :func:`tactile_studio.control.episode.final_metrics` when the run ended, and the per-step
@@ -21,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio import imageio
-from tactile_studio.control.records import centroid_l2_mm, image_mse, run_ending
+from tactile_studio.control.records import EDGE_HELD_MM, centroid_l2_mm, image_mse, run_ending
 from tactile_studio.studio import workspace
 from tactile_studio.studio.curves import Series, plot_curves
 from tactile_studio.studio.strips import PANEL_COLS, PANEL_SCALE, grid, tile, vstack
@@ -51,6 +55,13 @@ class RunRow:
     steps: int
     ended: str | None  # cancelled | stopped | failed (records.run_ending); None: all its steps
     mtime: float
+    # Where the run started (records.start_metrics) and how often the travel box held it
+    # (records.edge_held): None in runs recorded before they were (shown blank).
+    start_l2_mm: float | None = None
+    start_mse: float | None = None
+    goal_on_start_face: bool | None = None  # die: the goal's face was on top at the start
+    edge_held: dict | None = None
+    seed: int | None = None  # the studio's run seed: the same seed, the same reset on a simulated rig
 
     @property
     def goal_label(self) -> str:
@@ -61,7 +72,7 @@ class RunRow:
         text = f"{self.l2_mm:.2f} mm" if self.l2_mm is not None else (
             f"MSE {self.mse:.5f}" if self.mse is not None else "no metrics")
         if self.success is not None:
-            text += ", success" if self.success else ", missed"
+            text += (", success" if self.success else ", missed") + (" (goal = start face)" * bool(self.goal_on_start_face))
         return text + (f", {self.ended}" if self.ended else "")
 
 
@@ -87,6 +98,8 @@ def run_row(run_dir: Path, runs_dir: Path) -> RunRow:
     except ValueError:
         name = run_dir.name
     steps = meta.get("steps")
+    start = metrics.get("start") if isinstance(metrics.get("start"), dict) else {}
+    seed = info.get("seed")
     row = RunRow(path=run_dir, name=name, controller=str(meta.get("controller", "?")),
                  task=meta.get("task") if isinstance(meta.get("task"), str) else None,
                  goal_name=goal.get("name") if isinstance(goal.get("name"), str) else None,
@@ -94,7 +107,12 @@ def run_row(run_dir: Path, runs_dir: Path) -> RunRow:
                  success=metrics.get("success") if isinstance(metrics.get("success"), bool) else None,
                  l2_missing=metrics.get("l2_missing") if isinstance(metrics.get("l2_missing"), str) else None,
                  steps=int(steps) if isinstance(steps, int) else 0, ended=run_ending(info),
-                 mtime=workspace.mtime(meta_path))
+                 mtime=workspace.mtime(meta_path), start_l2_mm=_num(start.get("l2_mm")),
+                 start_mse=_num(start.get("mse")),
+                 goal_on_start_face=start.get("goal_on_start_face") if isinstance(start.get("goal_on_start_face"),
+                                                                                  bool) else None,
+                 edge_held=metrics.get("edge_held") if isinstance(metrics.get("edge_held"), dict) else None,
+                 seed=seed if isinstance(seed, int) and not isinstance(seed, bool) else None)
     _ROWS[key] = row
     return row
 
@@ -129,22 +147,63 @@ def _cell(value, fmt: str) -> str:
     return "-" if value is None else format(value, fmt)
 
 
+def _edge_cell(held: dict | None) -> str:
+    """``13/20 (y)``: the actions the travel box held back; ``0/20``; ``-`` when not recorded."""
+    if not isinstance(held, dict) or not isinstance(held.get("steps"), int):
+        return "-"
+    axes = "".join(a for a in "xyz" if isinstance(held.get(a), int) and held[a] > 0)
+    return f"{held['steps']}/{held.get('of', '?')}" + (f" ({axes})" if axes else "") + (" ⚠" if held["steps"] else "")
+
+
 def compare_table(rows: list[RunRow]) -> str:
-    """The markdown table of a goal's runs, oldest first, numbered as in the images."""
+    """The markdown table of a goal's runs, oldest first, numbered as in the images: where each
+    started and ended (L2 in mm where the truth is known; the image MSE always), die success
+    (marked where the goal was the start face), the actions held at the travel edge, the seed
+    (on a simulated rig, the same seed is the same start) and the steps. Fields a run recorded
+    before they existed are blank (``-``)."""
     die = any(r.success is not None for r in rows)
-    head = "| # | run | controller | final L2 [mm] | image MSE |" + (" die |" if die else "") + " steps |"
+    head = ("| # | run | controller | start L2 [mm] | final L2 [mm] | start MSE | final MSE |"
+            + (" die |" if die else "") + " at travel edge | seed | steps |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for i, r in enumerate(rows, 1):
         cells = [str(i), r.name, r.controller + (f" ({r.ended})" if r.ended else ""),
-                 _cell(r.l2_mm, ".3f"), _cell(r.mse, ".5f")]
+                 _cell(r.start_l2_mm, ".3f"), _cell(r.l2_mm, ".3f"), _cell(r.start_mse, ".5f"), _cell(r.mse, ".5f")]
         if die:
-            cells.append("-" if r.success is None else ("success" if r.success else "missed"))
-        cells.append(str(r.steps))
+            cells.append("-" if r.success is None else ("success" if r.success else "missed")
+                         + (" (goal = start face)" if r.goal_on_start_face else ""))
+        cells += [_edge_cell(r.edge_held), _cell(r.seed, "d"), str(r.steps)]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += fairness_notes(rows)
     missing = next((r.l2_missing for r in rows if r.l2_mm is None and r.l2_missing), None)
     if missing:
         lines.append(f"\nno L2 in mm: {missing}")
     return "\n".join(lines)
+
+
+START_SPREAD_MM = 0.5  # starts further apart than this are called out: the runs did not face the same task
+
+
+def fairness_notes(rows: list[RunRow]) -> list[str]:
+    """The lines under the table that say where a comparison is unfair: different starts, a die
+    goal that was the start face, actions held at the travel edge."""
+    notes = []
+    starts = [(i, r.start_l2_mm) for i, r in enumerate(rows, 1) if r.start_l2_mm is not None]
+    if len(starts) >= 2:
+        lo, hi = min(starts, key=lambda s: s[1]), max(starts, key=lambda s: s[1])
+        if hi[1] - lo[1] > START_SPREAD_MM:
+            notes.append(f"\n**different starts**: run {lo[0]} started {lo[1]:.2f} mm from the goal, run {hi[0]} "
+                         f"{hi[1]:.2f} mm; runs with the same seed start alike on a simulated rig")
+    if len(starts) < len(rows):
+        notes.append("\nstart not recorded (blank): runs made before the start was recorded")
+    faced = [str(i) for i, r in enumerate(rows, 1) if r.goal_on_start_face]
+    if faced:
+        notes.append(f"\n**goal = the die's start face** (run {', '.join(faced)}): the goal face was on top before "
+                     "the first action, so a success there says nothing of the controller")
+    edged = [str(i) for i, r in enumerate(rows, 1) if isinstance(r.edge_held, dict) and r.edge_held.get("steps")]
+    if edged:
+        notes.append(f"\n**held at the travel edge** (run {', '.join(edged)}): actions whose target the travel box "
+                     f"cut by more than {EDGE_HELD_MM:g} mm; the stage pushed against its limit")
+    return notes
 
 
 def compare_view(rows: list[RunRow], records: list) -> tuple[np.ndarray, np.ndarray, str]:

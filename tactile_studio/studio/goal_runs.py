@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tactile_studio.control.records import edge_note
 from tactile_studio.errors import ConfigError, RecordingError
 
 log = logging.getLogger(__name__)
@@ -83,6 +84,14 @@ def _outcome_text(metrics: dict, goal_truth: dict | None) -> str:
         text += f", die face {face} (goal {goal_truth['die_top_face']}): {'success' if metrics['success'] else 'missed'}"
     if metrics.get("deflection_err_deg") is not None:
         text += f", stick deflection off by {metrics['deflection_err_deg']:.1f} deg"
+    start = metrics.get("start") or {}
+    if start.get("l2_mm") is not None:
+        text += f", started {start['l2_mm']:.2f} mm away"
+    if start.get("goal_on_start_face"):
+        text += "; the goal is the die's start face (on top before the first action): choose a goal on another face"
+    edge = edge_note(metrics.get("edge_held"))
+    if edge:
+        text += f"; {edge}"
     return text
 
 

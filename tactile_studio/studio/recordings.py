@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio import imageio
-from tactile_studio.control.records import run_ending
+from tactile_studio.control.records import EDGE_HELD_MM, edge_note, run_ending
 from tactile_studio.data.episodes import EpisodeStore, episode_indices, read_meta
 from tactile_studio.errors import RecordingError
 from tactile_studio.studio import workspace
@@ -148,6 +148,13 @@ def run_summary(root: Path, record) -> str:
              + (f" (**{ending}**)" if ending else ""), _goal_line(record)]
     if info.get("failed"):
         lines.append(f"- failed: {info['failed']}")
+    start = metrics.get("start") if isinstance(metrics.get("start"), dict) else None
+    if start is None:
+        lines.append("- start: not recorded (a run made before the start was recorded)")
+    elif start.get("l2_mm") is not None:
+        lines.append(f"- start: **{start['l2_mm']:.3f} mm** from the goal (image MSE {_fmt(start.get('mse'))})")
+    elif start.get("mse") is not None:
+        lines.append(f"- start: image MSE {_fmt(start['mse'])} to the goal")
     if metrics.get("l2_mm") is not None:
         lines.append(f"- final L2 to the goal: **{metrics['l2_mm']:.3f} mm** (true pressure centroids)")
     elif metrics.get("l2_missing") or not record.goal_truth:
@@ -156,6 +163,13 @@ def run_summary(root: Path, record) -> str:
         face = (metrics.get("final_truth") or {}).get("die_top_face")
         goal_face = (record.goal_truth or {}).get("die_top_face")
         lines.append(f"- die: face {face} on top, goal {goal_face}: **{'success' if metrics['success'] else 'missed'}**")
+        if start is not None and start.get("goal_on_start_face"):
+            lines.append(f"- **the goal is the die's start face**: face {goal_face} was on top before the first "
+                         "action, so this success says nothing of the controller")
+    edge = edge_note(metrics.get("edge_held"))
+    if edge:
+        lines.append(f"- **{edge}**: the travel box cut each target by more than {EDGE_HELD_MM:g} mm; "
+                     "the stage pushed against its limit (and what it touched with it)")
     if metrics.get("mse") is not None:
         lines.append(f"- final image MSE: {_fmt(metrics['mse'])}")
     if metrics.get("deflection_err_deg") is not None:
