@@ -115,8 +115,9 @@ def test_every_run_records_its_start_by_the_final_metrics_formula(tmp_path):
     assert a.metrics["start"]["l2_mm"] != pytest.approx(c.metrics["start"]["l2_mm"], abs=1e-3)
     rows = next(iter(group_runs(run_rows(runs)).values()))
     table = compare_table(rows)
-    assert "| start L2 [mm] | final L2 [mm] |" in table and "| seed |" in table
-    assert f"| {a.metrics['start']['l2_mm']:.3f} |" in table and "| 7 |" in table and "| 8 |" in table
+    assert "| L2 [mm] start → final |" in table and "| seed |" in table
+    assert f"| {a.metrics['start']['l2_mm']:.3f} → {a.metrics['l2_mm']:.3f} |" in table
+    assert "| 7 |" in table and "| 8 |" in table
     assert f"- start: **{a.metrics['start']['l2_mm']:.3f} mm** from the goal" in run_summary(runs / "a", a)
 
 
@@ -140,7 +141,8 @@ def test_runs_recorded_before_the_start_was_show_it_blank(tmp_path):
     table = compare_table([row])
     line = next(ln for ln in table.splitlines() if ln.startswith("| 1 |"))
     cells = [c.strip() for c in line.strip("|").split("|")]
-    assert cells[3] == "-" and cells[5] == "-" and cells[7] == "-"  # start L2, start MSE, at travel edge
+    assert cells[3] == "- → -"  # no goal truth here: no L2 at either end
+    assert cells[4] == f"- → {row.mse:.5f}" and cells[5] == "-"  # start blank, the final kept; at travel edge
     assert "start not recorded" in table
     assert "- start: not recorded" in run_summary(old, read_run(old))
 

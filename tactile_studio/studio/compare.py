@@ -162,12 +162,13 @@ def compare_table(rows: list[RunRow]) -> str:
     (on a simulated rig, the same seed is the same start) and the steps. Fields a run recorded
     before they existed are blank (``-``)."""
     die = any(r.success is not None for r in rows)
-    head = ("| # | run | controller | start L2 [mm] | final L2 [mm] | start MSE | final MSE |"
+    head = ("| # | run | controller | L2 [mm] start → final | image MSE start → final |"
             + (" die |" if die else "") + " at travel edge | seed | steps |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for i, r in enumerate(rows, 1):
         cells = [str(i), r.name, r.controller + (f" ({r.ended})" if r.ended else ""),
-                 _cell(r.start_l2_mm, ".3f"), _cell(r.l2_mm, ".3f"), _cell(r.start_mse, ".5f"), _cell(r.mse, ".5f")]
+                 f"{_cell(r.start_l2_mm, '.3f')} → {_cell(r.l2_mm, '.3f')}",
+                 f"{_cell(r.start_mse, '.5f')} → {_cell(r.mse, '.5f')}"]
         if die:
             cells.append("-" if r.success is None else ("success" if r.success else "missed")
                          + (" (goal = start face)" if r.goal_on_start_face else ""))

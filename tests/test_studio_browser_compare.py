@@ -1,0 +1,106 @@
+"""The Review tab's run comparison shows where each run started, in a real browser (issue 25, item 5).
+
+Debian's chromium driven by playwright, as in ``test_studio_browser_goals.py``. The workspace
+is made before the studio opens: a ball goal captured with the simulator's truth, two centroid
+runs toward it from different seeds (different starts), and a copy of one as a run recorded
+before the start was (its start fields removed). The comparison's table must show each run's
+start distance in mm (the recorded one), its seed, and a blank start for the old run.
+Screenshot: ``/tmp/compare_starts.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tactile_studio.control.episode import RigSession, RunConfig
+from tactile_studio.control.goals import GoalStore, capture_truth
+from tactile_studio.rig import open_rig
+from tactile_studio.studio import job_defs
+from tactile_studio.studio.app import Studio, StudioConfig
+from tactile_studio.studio.job_runner import JobRunner
+from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
+from tests.support import free_port
+
+expect = playwright_api.expect
+WAIT_MS = 90_000  # a busy shared machine
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """A goal and three runs toward it: two from seeds 11 and 12, one as recorded before issue 25."""
+    root = tmp_path_factory.mktemp("workspace")
+    rig = open_rig("sim:ball")
+    try:
+        RigSession(rig, RunConfig()).start(np.random.default_rng(3))
+        store = GoalStore(root / "goals")
+        store.save(rig.sensor.read(), name="ball-goal", position_mm=rig.stage.position_mm, rig=rig.spec,
+                   task=rig.task, truth=capture_truth(rig))
+        for name, seed in (("centroid-a", 11), ("centroid-b", 12)):
+            runner = JobRunner()
+            runner.submit(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2,
+                                                     run_dir=root / "runs" / name, seed=seed))
+            status = runner.wait(120)
+            assert status.state == "done", status.error
+            time.sleep(0.02)  # distinct modification times: the table lists the runs oldest first
+    finally:
+        rig.close()
+    old = root / "runs" / "old"
+    shutil.copytree(root / "runs" / "centroid-a", old)
+    meta = json.loads((old / "run.json").read_text())
+    del meta["metrics"]["start"], meta["metrics"]["edge_held"], meta["info"]["seed"]
+    (old / "run.json").write_text(json.dumps(meta))
+    return root
+
+
+@pytest.fixture(scope="module")
+def studio(workspace):
+    s = Studio(StudioConfig(rig="sim:ball", port=free_port(), workspace=workspace)).start()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def page(studio, tmp_path_factory):
+    expect.set_options(timeout=WAIT_MS)
+    with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
+        yield studio_page(context, studio.url, WAIT_MS)
+    expect.set_options(timeout=None)
+
+
+def _start_l2(workspace: Path, name: str) -> float:
+    return json.loads((workspace / "runs" / name / "run.json").read_text())["metrics"]["start"]["l2_mm"]
+
+
+def test_the_comparison_shows_each_runs_start_distance(workspace, page):
+    page.get_by_role("tab", name="Review").click()
+    page.get_by_role("button", name="Refresh").click()
+    table = page.locator("table", has_text="L2 [mm] start → final").first
+    expect(table).to_be_visible()
+    expect(table.locator("tbody tr")).to_have_count(3)
+    headers = [h.strip() for h in table.locator("thead th").all_inner_texts()]
+    l2_col, seed_col = headers.index("L2 [mm] start → final"), headers.index("seed")
+    assert "at travel edge" in headers
+    cells = {}
+    for row in table.locator("tbody tr").all():
+        texts = [t.strip() for t in row.locator("td").all_inner_texts()]
+        cells[texts[1]] = texts
+    a, b = _start_l2(workspace, "centroid-a"), _start_l2(workspace, "centroid-b")
+    assert cells["centroid-a"][l2_col].startswith(f"{a:.3f} → ") and cells["centroid-a"][seed_col] == "11"
+    assert cells["centroid-b"][l2_col].startswith(f"{b:.3f} → ") and cells["centroid-b"][seed_col] == "12"
+    old_final = cells["centroid-a"][l2_col].split(" → ")[1]  # a copy of run a: the same end, no start recorded
+    assert cells["old"][l2_col] == f"- → {old_final}" and cells["old"][seed_col] == "-"  # blank, no crash
+    # the whole table fits the panel: every column's right edge inside the panel's
+    right = table.evaluate("t => t.getBoundingClientRect().right")
+    panel = table.evaluate("t => t.closest('.mantine-ScrollArea-viewport, [data-dock-tab-panel], body')"
+                           ".getBoundingClientRect().right")
+    assert right <= panel + 1, (right, panel)
+    expect(page.get_by_text("start not recorded").first).to_be_visible()
+    table.scroll_into_view_if_needed()
+    time.sleep(0.3)
+    page.screenshot(path="/tmp/compare_starts.png")
