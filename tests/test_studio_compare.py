@@ -180,3 +180,40 @@ def test_start_metrics_mark_a_die_goal_only_when_its_face_is_the_start_face():
     assert on["l2_mm"] == pytest.approx(5.0) and on["mse"] == 0.0 and on["position_mm"] == [0.0, 0.0, 10.0]
     hardware = start_metrics(img, img, None, None, np.zeros(3, np.float32))  # no truth: the image MSE only
     assert hardware["l2_mm"] is None and "goal_on_start_face" not in hardware
+
+
+def test_compare_runs_each_chosen_controller_from_the_same_start(tmp_path):
+    from types import SimpleNamespace
+
+    from tactile_studio.errors import ConfigError
+    from tactile_studio.studio.compare import NEW_START, run_goal_of, start_choices
+
+    rig = open_rig("sim:ball")
+    store = GoalStore(tmp_path / "goals")
+    runs = tmp_path / "runs"
+    try:
+        _goal_on(rig, store, "ball-goal", seed=3)
+        _done(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2, run_dir=runs / "first", seed=7))
+        rows = next(iter(group_runs(run_rows(runs)).values()))
+        choices = start_choices(rows)
+        assert list(choices.values()) == [7, None] and NEW_START in choices
+        assert next(iter(choices)).startswith("run 1's start (centroid, seed 7, ")
+        goal = run_goal_of(read_run(runs / "first"), "ball-goal")
+        status = _done(job_defs.make_same_start_job(rig, goal, ["centroid", "mpc"], seed=7, steps=1, runs_dir=runs))
+    finally:
+        rig.close()
+    assert len(status.result["runs"]) == 2 and status.result["seed"] == 7
+    group = group_runs(run_rows(runs))
+    assert len(group) == 1  # the same goal image: one comparison
+    rows = next(iter(group.values()))
+    assert sorted(r.controller for r in rows) == ["centroid", "centroid", "mpc"]
+    first = run_row(runs / "first", runs)
+    for row in rows:  # every run started where the first did
+        assert row.seed == 7 and row.start_l2_mm == pytest.approx(first.start_l2_mm, abs=1e-9)
+    assert "different starts" not in compare_table(rows)
+    hardware = SimpleNamespace(stage=SimpleNamespace(state="idle"), is_simulated=False)
+    with pytest.raises(ConfigError, match="simulated rig"):  # a real rig cannot be put back where a run began
+        job_defs.make_same_start_job(hardware, goal, ["centroid"], seed=1, steps=1, runs_dir=runs)
+    with pytest.raises(ConfigError, match="choose controllers"):
+        job_defs.make_same_start_job(SimpleNamespace(stage=hardware.stage, is_simulated=True), goal, [], seed=1,
+                                     steps=1, runs_dir=runs)

@@ -209,7 +209,7 @@ class Studio:
         with tabs.add_tab("Jobs", "player-play"):
             jobs = JobsPanel(gui, state, runner)
         with tabs.add_tab("Review", "movie"):
-            review = ReviewPanel(gui, state)
+            review = ReviewPanel(gui, state, runner)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
 
     def _notify_all(self, title: str, body: str, level: str) -> None:

@@ -234,3 +234,31 @@ def compare_view(rows: list[RunRow], records: list) -> tuple[np.ndarray, np.ndar
     if len(shown) < len(rows):
         text += f"\n\nthe images show the newest {len(shown)}"
     return vstack([finals], gap_px=0), plot, text
+
+
+NEW_START = "a new start (a fresh seed)"
+
+
+def start_choices(rows: list[RunRow]) -> dict[str, int | None]:
+    """What Compare's "Start" dropdown offers to run the chosen controllers from: each seed the
+    goal's runs started from (its first run named, with its start distance), then a fresh seed (None)."""
+    out: dict[str, int | None] = {}
+    seen: set[int] = set()
+    for i, r in enumerate(rows, 1):
+        if r.seed is None or r.seed in seen:
+            continue
+        seen.add(r.seed)
+        where = f", {r.start_l2_mm:.2f} mm away" if r.start_l2_mm is not None else ""
+        out[f"run {i}'s start ({r.controller}, seed {r.seed}{where})"] = r.seed
+    out[NEW_START] = None
+    return out
+
+
+def run_goal_of(record, fallback_name: str):
+    """The goal of a recorded run as a new run takes it (:class:`~tactile_studio.studio.goal_runs.RunGoal`):
+    the very image, what the studio knew of it and its truth, so the new run compares with this one."""
+    from tactile_studio.studio.goal_runs import RunGoal
+
+    info = record.info.get("goal") if isinstance(record.info.get("goal"), dict) else {}
+    info = {"name": fallback_name, "source": "run", "task": record.task, "rig": record.rig, "time": None, **info}
+    return RunGoal(np.asarray(record.goal), info, record.goal_truth)

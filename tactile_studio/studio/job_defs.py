@@ -292,3 +292,74 @@ def make_centroid_job(rig, goal_path: Path, *, steps: int, run_dir: Path, seed: 
 
     return Job(name=f"centroid baseline {steps} steps toward {goal.info['name']}", run=run, uses_hardware=True,
                kind="centroid")
+
+
+SAME_START_CONTROLLERS = ("centroid", "mpc")  # what Compare offers to run from one start (MPC: the bundled model)
+
+
+def make_same_start_job(rig, goal, controllers, *, seed: int, steps: int, runs_dir: Path) -> Job:
+    """Each of ``controllers`` toward ``goal``, one after the other, every run from the same start.
+
+    Every run resets the rig from ``seed`` (as each studio run does from its own seed: the reset,
+    the start jitter and the press depth), so on a simulated rig, whose reset restores all of its
+    state, every run starts where the others did, and where an earlier run with that seed did.
+    The runs are written as ``runs_dir/<controller>-<time>-seed<seed>`` and compare toward the
+    same goal (the same image). MPC plans with the bundled model of the rig's task and the
+    paper's planner (:func:`~tactile_studio.control.registry.mpc_config`).
+
+    Args:
+        rig: the studio's simulated rig.
+        goal: a :class:`~tactile_studio.studio.goal_runs.RunGoal` (Compare's: the compared runs' own goal).
+        controllers: names from :data:`SAME_START_CONTROLLERS`, run in this order.
+        seed: the start's seed (an earlier run's, to start where it did).
+
+    Raises:
+        ConfigError: not a simulated rig (a real one cannot be put back where a run began), no
+            controller or an unknown one, or steps < 1.
+    """
+    from datetime import datetime
+
+    from tactile_studio.control.registry import build_controller, load_model, mpc_config, planning_threads
+    from tactile_studio.studio.goal_runs import run_toward_goal
+
+    _check_rig(rig)
+    if not rig.is_simulated:
+        raise ConfigError("runs from the same start need a simulated rig: a real rig cannot be reset to where "
+                          "a run began")
+    controllers = tuple(controllers)
+    unknown = [c for c in controllers if c not in SAME_START_CONTROLLERS]
+    if not controllers or unknown:
+        raise ConfigError(f"choose controllers among {', '.join(SAME_START_CONTROLLERS)}; got {list(controllers)}")
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    seed, level = int(seed), getattr(rig, "level", None)
+    stamp = f"{datetime.now():%Y%m%d-%H%M%S}"
+
+    def run(progress: Callable[[dict], None], cancel: threading.Event) -> dict:
+        runs: list[str] = []
+        for k, name in enumerate(controllers):
+            if cancel.is_set():
+                break
+
+            def part(info: dict, k: int = k, name: str = name) -> None:  # this run's progress as part of the job's
+                progress({**info, "fraction": (k + float(info.get("fraction") or 0.0)) / len(controllers),
+                          "eta_s": None, "text": f"{k + 1}/{len(controllers)} {name}: {info.get('text', '')}"})
+
+            with planning_threads():
+                if name == "mpc":
+                    part({"fraction": 0.0, "text": "loading the bundled model"})
+                    controller = build_controller("mpc", task=rig.task, level=level,
+                                                  predictor=load_model(resolve_mpc_model(None, rig.task, level),
+                                                                       rig.task, level),
+                                                  rng=np.random.default_rng([seed, 2]), mpc=mpc_config("mpc"))
+                else:
+                    controller = build_controller(name, task=rig.task, level=level)
+                result = run_toward_goal(rig, controller, goal, steps=steps, run_dir=runs_dir / f"{name}-{stamp}-seed{seed}",
+                                         seed=seed, label=name, progress=part, cancel=cancel,
+                                         cost_title="plan cost per step" if name == "mpc" else "centroid distance (px)")
+            if result.get("run"):
+                runs.append(result["run"])
+        return {"runs": runs, "seed": seed, "cancelled": cancel.is_set()}
+
+    return Job(name=f"{' and '.join(controllers)} from one start (seed {seed}) toward {goal.info.get('name')}",
+               run=run, uses_hardware=True, kind="same-start")

@@ -298,5 +298,5 @@ class JobsPanel:
                                      + (f"; {status.error}" if status.error else "")
                                      + (f"  \n**{verdict}**" if verdict else ""))
             self.state.emit("models", status.result)
-        elif status.kind in ("mpc", "centroid"):
+        elif status.kind in ("mpc", "centroid", "same-start"):
             self.state.emit("runs", status.result)

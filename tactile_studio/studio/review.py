@@ -32,7 +32,16 @@ from pathlib import Path
 
 from tactile_studio.data.episodes import episode_indices, episode_path
 from tactile_studio.studio import workspace
-from tactile_studio.studio.compare import RunRow, compare_view, group_label, group_runs, run_row
+from tactile_studio.studio.compare import (
+    NEW_START,
+    RunRow,
+    compare_view,
+    group_label,
+    group_runs,
+    run_goal_of,
+    run_row,
+    start_choices,
+)
 from tactile_studio.studio.recordings import (
     Entry,
     dataset_summary,
@@ -57,8 +66,9 @@ NO_GOALS = "(no runs yet)"
 class ReviewPanel:
     """The Review tab; refreshes itself when a collection, training or run job ends."""
 
-    def __init__(self, gui, state: StudioState):
-        self.state = state
+    def __init__(self, gui, state: StudioState, runner=None):
+        self.state, self.runner = state, runner
+        self._start_options: dict[str, int | None] = {}  # Compare's "Start" dropdown: text -> seed (None: fresh)
         self._entries: list[Entry] = []
         self._run_cache = None  # (path, record): the planned steps of the run on show
         self._records: dict[Path, tuple[float, object]] = {}  # run dir -> (mtime, record), for comparisons
@@ -90,6 +100,9 @@ class ReviewPanel:
                                                format="png", visible=False)
             self.compare_plot = gui.add_image(tile(None, label="no runs"), label="Distance to the goal per step",
                                               format="png", visible=False)
+            self.same_start = None
+            if state.is_simulated and runner is not None:  # a real rig cannot be put back where a run began
+                self._build_same_start(gui)
         self.skipped_md = gui.add_markdown("")
         for topic in ("datasets", "runs", "models"):
             state.on(topic, lambda _: self.refresh())
@@ -135,6 +148,7 @@ class ReviewPanel:
 
     def _show_comparison(self) -> None:
         rows = self._groups.get(self._group_options.get(self.compare_goal.value, ""), [])
+        self._refresh_starts(rows)
         if not rows:
             self.compare_image.visible = self.compare_plot.visible = False
             self.compare_md.content = "Run MPC and the centroid baseline toward a goal to compare them here."
@@ -150,6 +164,51 @@ class ReviewPanel:
         self.compare_md.content = text
         self.compare_image.image, self.compare_plot.image = image, plot
         self.compare_image.visible = self.compare_plot.visible = True
+
+    def _build_same_start(self, gui) -> None:
+        """Run the chosen controllers toward the compared goal from one start (the rig's reset seed)."""
+        self.same_start = gui.add_dropdown("Start", [NEW_START], hint="on the simulated rig a run's seed is its "
+                                           "start: the same seed resets the rig to the same place")
+        self.same_centroid = gui.add_checkbox("Centroid baseline", True)
+        self.same_mpc = gui.add_checkbox("MPC (bundled model)", True)
+        self.same_steps = gui.add_number("Run steps", 20, min=1, step=1)
+        self.same_button = gui.add_button("Run them from this start", icon="player-play", disabled=True)
+        self.same_button.on_click(lambda _: self._run_from_same_start())
+
+    def _refresh_starts(self, rows: list[RunRow]) -> None:
+        if self.same_start is None:
+            return
+        self._start_options = start_choices(rows) if rows else {}
+        options = list(self._start_options) or [NEW_START]
+        current = self.same_start.value
+        self.same_start.options = options
+        self.same_start.value = current if current in options else options[0]
+        if rows:
+            self.same_steps.value = max(r.steps for r in rows) or 20
+        self.same_button.disabled = not rows
+
+    def _run_from_same_start(self) -> None:
+        """Post the job (the runner runs it); a refusal is a notice, never a traceback."""
+        import secrets
+
+        from tactile_studio.errors import TactileStudioError
+        from tactile_studio.studio import job_defs
+
+        rows = self._groups.get(self._group_options.get(self.compare_goal.value, ""), [])
+        chosen = [name for name, box in (("centroid", self.same_centroid), ("mpc", self.same_mpc)) if box.value]
+        try:
+            if not rows:
+                raise TactileStudioError("no runs toward a goal to compare: run one first")
+            if self.state.rig is None:
+                raise TactileStudioError(self.state.why_no_rig())
+            seed = self._start_options.get(self.same_start.value)
+            seed = secrets.randbits(31) if seed is None else seed
+            goal = run_goal_of(self._record(rows[-1].path), rows[-1].goal_label)
+            self.runner.submit(job_defs.make_same_start_job(self.state.rig, goal, chosen, seed=seed,
+                                                            steps=int(self.same_steps.value),
+                                                            runs_dir=self.state.runs_dir))
+        except TactileStudioError as exc:
+            self.state.notify("Cannot start", str(exc), "warning")
 
     def _show_skipped(self) -> None:
         """The visible line of refused files; each newly refused file is announced once (log + browsers)."""
