@@ -4,13 +4,15 @@ Debian's chromium driven by playwright, as in ``test_studio_browser_goals.py``. 
 is made before the studio opens: a ball goal captured with the simulator's truth, two centroid
 runs toward it from different seeds (different starts), and a copy of one as a run recorded
 before the start was (its start fields removed). The comparison's table must show each run's
-start distance in mm (the recorded one), its seed, and a blank start for the old run.
-Screenshot: ``/tmp/compare_starts.png``.
+start distance in mm (the recorded one), its seed, and a blank start for the old run; then
+"Run them from this start" runs the centroid baseline again from run 1's seed, and the new run
+starts where run 1 did. Screenshots: ``/tmp/compare_starts.png``, ``/tmp/compare_same_start.png``.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -25,7 +27,7 @@ from tactile_studio.studio import job_defs
 from tactile_studio.studio.app import Studio, StudioConfig
 from tactile_studio.studio.job_runner import JobRunner
 from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
-from tests.support import free_port
+from tests.support import free_port, wait_until
 
 expect = playwright_api.expect
 WAIT_MS = 90_000  # a busy shared machine
@@ -84,17 +86,20 @@ def test_the_comparison_shows_each_runs_start_distance(workspace, page):
     expect(table).to_be_visible()
     expect(table.locator("tbody tr")).to_have_count(3)
     headers = [h.strip() for h in table.locator("thead th").all_inner_texts()]
-    l2_col, seed_col = headers.index("L2 [mm] start → final"), headers.index("seed")
-    assert "at travel edge" in headers
+    l2_col = headers.index("L2 [mm] start → final")
+    assert "edge held" in headers
     cells = {}
     for row in table.locator("tbody tr").all():
         texts = [t.strip() for t in row.locator("td").all_inner_texts()]
         cells[texts[1]] = texts
     a, b = _start_l2(workspace, "centroid-a"), _start_l2(workspace, "centroid-b")
-    assert cells["centroid-a"][l2_col].startswith(f"{a:.3f} → ") and cells["centroid-a"][seed_col] == "11"
-    assert cells["centroid-b"][l2_col].startswith(f"{b:.3f} → ") and cells["centroid-b"][seed_col] == "12"
+    assert cells["centroid-a"][l2_col].startswith(f"{a:.3f} → ")
+    assert cells["centroid-b"][l2_col].startswith(f"{b:.3f} → ")
     old_final = cells["centroid-a"][l2_col].split(" → ")[1]  # a copy of run a: the same end, no start recorded
-    assert cells["old"][l2_col] == f"- → {old_final}" and cells["old"][seed_col] == "-"  # blank, no crash
+    assert cells["old"][l2_col] == f"- → {old_final}"  # blank, no crash
+    number = {name: texts[0] for name, texts in cells.items()}
+    expect(page.get_by_text(f"starts: run {number['centroid-a']} from seed 11; run {number['centroid-b']} "
+                            "from seed 12").first).to_be_visible()
     # the whole table fits the panel: every column's right edge inside the panel's
     right = table.evaluate("t => t.getBoundingClientRect().right")
     panel = table.evaluate("t => t.closest('.mantine-ScrollArea-viewport, [data-dock-tab-panel], body')"
@@ -104,3 +109,35 @@ def test_the_comparison_shows_each_runs_start_distance(workspace, page):
     table.scroll_into_view_if_needed()
     time.sleep(0.3)
     page.screenshot(path="/tmp/compare_starts.png")
+
+
+def _rows(table) -> dict[str, list[str]]:
+    return {(texts := [t.strip() for t in row.locator("td").all_inner_texts()])[1]: texts
+            for row in table.locator("tbody tr").all()}
+
+
+def test_run_them_from_this_start_starts_where_the_chosen_run_did(workspace, studio, page):
+    start = page.get_by_label("Start", exact=True)
+    expect(start).to_have_value(re.compile(r"^run 1's start \(centroid, seed 11, \d+\.\d\d mm away\)$"))
+    page.get_by_label("MPC (bundled model)").uncheck()
+    box = page.get_by_label("Run steps", exact=True)
+    box.fill("1")
+    box.press("Enter")
+    page.get_by_role("button", name="Run them from this start").click()
+    status = wait_until(lambda: (st := studio.runner.status).kind == "same-start" and not st.running and st,
+                        timeout_s=180, what="the same-start job to end")
+    assert status.state == "done", status.error
+    assert len(status.result["runs"]) == 1 and status.result["seed"] == 11
+    table = page.locator("table", has_text="L2 [mm] start → final").first
+    expect(table.locator("tbody tr")).to_have_count(4)
+    headers = [h.strip() for h in table.locator("thead th").all_inner_texts()]
+    l2_col = headers.index("L2 [mm] start → final")
+    rows = _rows(table)
+    new = next(name for name in rows if name.endswith("-seed11"))
+    assert rows[new][2] == "centroid"
+    expect(page.get_by_text(re.compile(rf"starts: runs {rows['centroid-a'][0]}, {rows[new][0]} from seed 11"))
+           .first).to_be_visible()
+    assert rows[new][l2_col].startswith(f"{_start_l2(workspace, 'centroid-a'):.3f} → ")  # run 1's start
+    table.scroll_into_view_if_needed()
+    time.sleep(0.3)
+    page.screenshot(path="/tmp/compare_same_start.png")

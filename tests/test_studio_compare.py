@@ -86,7 +86,7 @@ def test_a_run_pushed_against_the_travel_edge_is_flagged_and_one_inside_is_not(t
     assert "**2 of 4 actions held at the travel edge (y 2)**" in run_summary(a, read_run(a))
     assert "held at the travel edge" not in run_summary(b, read_run(b))
     table = compare_table([run_row(b, tmp_path / "runs"), run_row(a, tmp_path / "runs")])
-    assert "| 0/3 |" in table and "| 2/4 (y) ⚠ |" in table
+    assert "| 0/3 | 3 |" in table and "| 2/4 (y) ⚠ | 4 |" in table
     assert "**held at the travel edge** (run 2)" in table
     assert json.loads((a / "run.json").read_text())["info"]["travel_mm"]["y"] == [-14.0, 14.0]
 
@@ -115,9 +115,9 @@ def test_every_run_records_its_start_by_the_final_metrics_formula(tmp_path):
     assert a.metrics["start"]["l2_mm"] != pytest.approx(c.metrics["start"]["l2_mm"], abs=1e-3)
     rows = next(iter(group_runs(run_rows(runs)).values()))
     table = compare_table(rows)
-    assert "| L2 [mm] start → final |" in table and "| seed |" in table
+    assert "| L2 [mm] start → final |" in table
     assert f"| {a.metrics['start']['l2_mm']:.3f} → {a.metrics['l2_mm']:.3f} |" in table
-    assert "| 7 |" in table and "| 8 |" in table
+    assert "starts: runs 1, 2 from seed 7; run 3 from seed 8" in table
     assert f"- start: **{a.metrics['start']['l2_mm']:.3f} mm** from the goal" in run_summary(runs / "a", a)
 
 
@@ -142,7 +142,7 @@ def test_runs_recorded_before_the_start_was_show_it_blank(tmp_path):
     line = next(ln for ln in table.splitlines() if ln.startswith("| 1 |"))
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[3] == "- → -"  # no goal truth here: no L2 at either end
-    assert cells[4] == f"- → {row.mse:.5f}" and cells[5] == "-"  # start blank, the final kept; at travel edge
+    assert cells[4] == f"- → {row.mse:.5f}" and cells[5] == "-"  # start blank, the final kept; edge held
     assert "start not recorded" in table
     assert "- start: not recorded" in run_summary(old, read_run(old))
 

@@ -158,12 +158,12 @@ def _edge_cell(held: dict | None) -> str:
 def compare_table(rows: list[RunRow]) -> str:
     """The markdown table of a goal's runs, oldest first, numbered as in the images: where each
     started and ended (L2 in mm where the truth is known; the image MSE always), die success
-    (marked where the goal was the start face), the actions held at the travel edge, the seed
-    (on a simulated rig, the same seed is the same start) and the steps. Fields a run recorded
-    before they existed are blank (``-``)."""
+    (marked where the goal was the start face), the actions held at the travel edge and the steps;
+    under it, the runs by seed (on a simulated rig, the same seed is the same start) and
+    :func:`fairness_notes`. Fields a run recorded before they existed are blank (``-``)."""
     die = any(r.success is not None for r in rows)
-    head = ("| # | run | controller | L2 [mm] start → final | image MSE start → final |"
-            + (" die |" if die else "") + " at travel edge | seed | steps |")
+    head = ("| # | run | controller | L2 [mm] start → final | MSE start → final |"
+            + (" die |" if die else "") + " edge held | steps |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for i, r in enumerate(rows, 1):
         cells = [str(i), r.name, r.controller + (f" ({r.ended})" if r.ended else ""),
@@ -172,13 +172,31 @@ def compare_table(rows: list[RunRow]) -> str:
         if die:
             cells.append("-" if r.success is None else ("success" if r.success else "missed")
                          + (" (goal = start face)" if r.goal_on_start_face else ""))
-        cells += [_edge_cell(r.edge_held), _cell(r.seed, "d"), str(r.steps)]
+        cells += [_edge_cell(r.edge_held), str(r.steps)]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += seeds_note(rows)
     lines += fairness_notes(rows)
     missing = next((r.l2_missing for r in rows if r.l2_mm is None and r.l2_missing), None)
     if missing:
         lines.append(f"\nno L2 in mm: {missing}")
     return "\n".join(lines)
+
+
+def _numbers(indices: list[int]) -> str:
+    return f"run{'s' * (len(indices) > 1)} {', '.join(map(str, indices))}"
+
+
+def seeds_note(rows: list[RunRow]) -> list[str]:
+    """``starts: runs 1, 3 from seed 11; run 2 from seed 12``: which runs share a start (a seed;
+    the same reset on a simulated rig); runs that recorded none are left out (seeds are long:
+    a line, not a column that would widen the table past the panel)."""
+    by_seed: dict[int, list[int]] = {}
+    for i, r in enumerate(rows, 1):
+        if r.seed is not None:
+            by_seed.setdefault(r.seed, []).append(i)
+    if not by_seed:
+        return []
+    return ["\nstarts: " + "; ".join(f"{_numbers(runs)} from seed {seed}" for seed, runs in by_seed.items())]
 
 
 START_SPREAD_MM = 0.5  # starts further apart than this are called out: the runs did not face the same task

@@ -69,6 +69,7 @@ class ReviewPanel:
     def __init__(self, gui, state: StudioState, runner=None):
         self.state, self.runner = state, runner
         self._start_options: dict[str, int | None] = {}  # Compare's "Start" dropdown: text -> seed (None: fresh)
+        self._starts_goal: str | None = None  # the goal (fingerprint) whose starts the dropdown offers
         self._entries: list[Entry] = []
         self._run_cache = None  # (path, record): the planned steps of the run on show
         self._records: dict[Path, tuple[float, object]] = {}  # run dir -> (mtime, record), for comparisons
@@ -180,9 +181,12 @@ class ReviewPanel:
             return
         self._start_options = start_choices(rows) if rows else {}
         options = list(self._start_options) or [NEW_START]
-        current = self.same_start.value
+        current, goal = self.same_start.value, rows[-1].goal_digest if rows else None
         self.same_start.options = options
-        self.same_start.value = current if current in options else options[0]
+        # another goal: its first run's start; the same goal (a refresh): what was chosen, while it is offered
+        keep = goal == self._starts_goal and current in options
+        self.same_start.value = current if keep else options[0]
+        self._starts_goal = goal
         if rows:
             self.same_steps.value = max(r.steps for r in rows) or 20
         self.same_button.disabled = not rows
