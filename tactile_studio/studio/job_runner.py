@@ -48,7 +48,7 @@ class Job:
     name: str
     run: Callable[[Callable[[dict], None], threading.Event], Any]
     uses_hardware: bool = False  # drives the studio's stage: holds the hardware lock while it runs
-    kind: str = "job"  # collect | train | mpc | centroid: lets panels react to the kind that finished
+    kind: str = "job"  # collect | train | mpc | centroid | same-start: lets panels react to the kind that finished
 
 
 @dataclass(frozen=True)

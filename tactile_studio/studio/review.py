@@ -10,8 +10,11 @@ the real frames that followed (MPC), or all its frames (the centroid baseline).
 Runs toward the same goal are compared side by side: the runs are grouped by their goal's
 image (:func:`tactile_studio.studio.workspace.goal_digest`: the same goal file, whatever it is
 called now and whichever front end made the run), and a goal's group shows a table
-(controller, final L2 mm, image MSE, die success, steps), the final frames side by side
-and the distance to the goal per step of every run in one plot.
+(controller, L2 mm and image MSE at the start and the end, die success, actions held at the
+travel edge, steps; which runs share a start seed, and where the comparison is unfair), the
+final frames side by side and the distance to the goal per step of every run in one plot. On
+a simulated rig it also runs the chosen controllers toward that goal from one start (a run's
+seed, or a fresh one), so that they can be compared fairly.
 
 A model shows the validation film strip and the numbers ``tactile-studio train`` leaves
 beside it (``strip.png``, ``eval.json``), and the task it was trained on.
