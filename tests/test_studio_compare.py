@@ -6,6 +6,7 @@ goal that was the start face.
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from tactile_studio.control.records import (
 from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.compare import compare_table, group_runs, run_row
+from tactile_studio.studio.goal_runs import RunGoal, load_run_goal, start_face_warning
 from tactile_studio.studio.job_runner import JobRunner
 from tactile_studio.studio.recordings import run_rows, run_summary
 
@@ -152,6 +154,14 @@ def test_a_die_goal_on_the_start_face_is_marked_in_the_run_and_in_compare(tmp_pa
     store = GoalStore(tmp_path / "goals")
     try:
         goal = _goal_on(rig, store, "die-start", seed=4)  # captured at the start: the start face on top
+        warning = start_face_warning(rig, load_run_goal(rig, store.folder / "die-start.png"))  # before any run
+        assert warning and f"face {goal.truth['die_top_face']} on top, the face the die starts on" in warning
+        other = RunGoal(np.zeros((240, 320, 3), np.uint8), {"name": "x"}, {**goal.truth, "die_top_face": 7})
+        assert start_face_warning(rig, other) is None
+        lines = []
+        job_defs.make_centroid_job(rig, store.folder / "die-start.png", steps=1, run_dir=tmp_path / "runs" / "die-0",
+                                   seed=5).run(lines.append, threading.Event())
+        assert "(warning: goal 'die-start' shows face" in lines[0]["text"]  # said as the run starts
         status = _done(job_defs.make_centroid_job(rig, store.folder / "die-start.png", steps=1,
                                                   run_dir=tmp_path / "runs" / "die-1", seed=5))
     finally:

@@ -72,6 +72,20 @@ def load_run_goal(rig, goal_path: Path) -> RunGoal:
     return RunGoal(image, info, goal.truth)
 
 
+def start_face_warning(rig, goal: RunGoal) -> str | None:
+    """A warning when ``goal`` is a die goal on the face a reset of ``rig`` puts on top (the run
+    starts on it: its success would say nothing), else None. Read before the run from the simulated
+    die's reset face; a rig that does not say its start face gives None (the run's record still
+    marks it: :func:`~tactile_studio.control.records.start_metrics`)."""
+    face = (goal.truth or {}).get("die_top_face")
+    task = getattr(getattr(rig, "world", None), "task", None)  # the simulated task, read only
+    start = getattr(task, "start_face", None)
+    if face is None or not isinstance(start, int) or face != start:
+        return None
+    return (f"goal {goal.info.get('name')!r} shows face {face} on top, the face the die starts on: the run begins "
+            "at its goal, so its success says nothing; capture a goal on another face")
+
+
 def _outcome_text(metrics: dict, goal_truth: dict | None) -> str:
     """``, L2 0.12 mm, die face 7 (goal 7): success`` -- the task units of a finished run."""
     text = ""
@@ -150,7 +164,11 @@ def run_toward_goal(rig, controller, goal: RunGoal, *, steps: int, run_dir: Path
             info["plot"] = {"title": cost_title, "x": list(cost_x), "y": list(cost_y)}
         progress(info)
 
-    progress({"fraction": 0.0, "eta_s": None, "text": f"{label}: pressing into the object"})
+    warning = start_face_warning(rig, goal)
+    if warning:
+        log.warning("%s", warning)
+    progress({"fraction": 0.0, "eta_s": None,
+              "text": f"{label}: pressing into the object" + (f" (warning: {warning})" if warning else "")})
     try:  # Cancel and STOP end the run before its next move (the runner checks before each one)
         record = run_episode(rig, controller, goal.image, config=RunConfig(steps=steps),
                              rng=np.random.default_rng([seed, 1]), goal_truth=goal.truth, progress=on_step,
