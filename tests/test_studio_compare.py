@@ -221,9 +221,13 @@ def test_compare_runs_each_chosen_controller_from_the_same_start(tmp_path):
     for row in rows:  # every run started where the first did
         assert row.seed == 7 and row.start_l2_mm == pytest.approx(first.start_l2_mm, abs=1e-9)
     assert "different starts" not in compare_table(rows)
+    assert goal.info["task"] == "ball" and goal.info["name"] == "ball-goal"
+    with pytest.raises(ConfigError, match="the ball task.*the stick task"):
+        stick = SimpleNamespace(stage=SimpleNamespace(state="idle"), is_simulated=True, task="stick", spec="sim:stick")
+        job_defs.make_same_start_job(stick, goal, ["centroid"], seed=1, steps=1, runs_dir=runs)
     hardware = SimpleNamespace(stage=SimpleNamespace(state="idle"), is_simulated=False)
     with pytest.raises(ConfigError, match="simulated rig"):  # a real rig cannot be put back where a run began
         job_defs.make_same_start_job(hardware, goal, ["centroid"], seed=1, steps=1, runs_dir=runs)
     with pytest.raises(ConfigError, match="choose controllers"):
-        job_defs.make_same_start_job(SimpleNamespace(stage=hardware.stage, is_simulated=True), goal, [], seed=1,
-                                     steps=1, runs_dir=runs)
+        job_defs.make_same_start_job(SimpleNamespace(stage=hardware.stage, is_simulated=True, task="ball"), goal, [],
+                                     seed=1, steps=1, runs_dir=runs)

@@ -278,5 +278,6 @@ def run_goal_of(record, fallback_name: str):
     from tactile_studio.studio.goal_runs import RunGoal
 
     info = record.info.get("goal") if isinstance(record.info.get("goal"), dict) else {}
-    info = {"name": fallback_name, "source": "run", "task": record.task, "rig": record.rig, "time": None, **info}
+    info = {"name": fallback_name, "source": "run", "rig": record.rig, "time": None, **info,
+            "task": info.get("task") or record.task}
     return RunGoal(np.asarray(record.goal), info, record.goal_truth)

@@ -314,8 +314,8 @@ def make_same_start_job(rig, goal, controllers, *, seed: int, steps: int, runs_d
         seed: the start's seed (an earlier run's, to start where it did).
 
     Raises:
-        ConfigError: not a simulated rig (a real one cannot be put back where a run began), no
-            controller or an unknown one, or steps < 1.
+        ConfigError: not a simulated rig (a real one cannot be put back where a run began), the
+            goal's task is not the rig's, no controller or an unknown one, or steps < 1.
     """
     from datetime import datetime
 
@@ -332,6 +332,10 @@ def make_same_start_job(rig, goal, controllers, *, seed: int, steps: int, runs_d
         raise ConfigError(f"choose controllers among {', '.join(SAME_START_CONTROLLERS)}; got {list(controllers)}")
     if steps < 1:
         raise ConfigError(f"steps must be >= 1, got {steps}")
+    task = goal.info.get("task")
+    if task is not None and rig.task is not None and task != rig.task:
+        raise ConfigError(f"these runs were made on the {task} task; this rig is {rig.spec} (the {rig.task} task): "
+                          f"open the studio on a {task} rig to run them again")
     seed, level = int(seed), getattr(rig, "level", None)
     stamp = f"{datetime.now():%Y%m%d-%H%M%S}"
 

@@ -189,9 +189,9 @@ class ReviewPanel:
         # another goal: its first run's start; the same goal (a refresh): what was chosen, while it is offered
         keep = goal == self._starts_goal and current in options
         self.same_start.value = current if keep else options[0]
-        self._starts_goal = goal
-        if rows:
+        if rows and goal != self._starts_goal:  # another goal: as many steps as its runs took (the user's otherwise)
             self.same_steps.value = max(r.steps for r in rows) or 20
+        self._starts_goal = goal
         self.same_button.disabled = not rows
 
     def _run_from_same_start(self) -> None:
