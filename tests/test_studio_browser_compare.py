@@ -4,7 +4,7 @@ Debian's chromium driven by playwright, as in ``test_studio_browser_goals.py``. 
 is made before the studio opens: a ball goal captured with the simulator's truth, two centroid
 runs toward it from different seeds (different starts), and a copy of one as a run recorded
 before the start was (its start fields removed). The comparison's table must show each run's
-start distance in mm (the recorded one), its seed, and a blank start for the old run; then
+start distance in mm (the recorded one), which runs started from which seed, and a blank start for the old run; then
 "Run them from this start" runs the centroid baseline again from run 1's seed, and the new run
 starts where run 1 did. Screenshots: ``/tmp/compare_starts.png``, ``/tmp/compare_same_start.png``.
 """
