@@ -217,7 +217,7 @@ class Studio:
         with tabs.add_tab("Jobs", "player-play"):
             jobs = JobsPanel(gui, state, runner)
         with tabs.add_tab("Review", "movie"):
-            review = ReviewPanel(gui, state)
+            review = ReviewPanel(gui, state, runner)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
         # Every tab sees how many tabs are connected (they drive one machine and share its settings).
         def count_clients(_client) -> None:
