@@ -128,3 +128,13 @@ def test_a_ball_in_its_dimple_goes_further_than_a_pure_roller():
         moved = rig.ground_truth().object_pos_mm - start
         assert 1.65 <= moved[0] <= 3.0, f"the ball moved {moved[0]:.2f} mm for the carriage's 3"
         assert abs(moved[1]) < 0.3
+
+
+def test_a_drag_loads_the_gel_sideways_so_the_imprint_shears():
+    """The optics shear the imprint by the tangential load on the gel (gel_bench.py); on the
+    yielding level that load is on the tiles, not the pad (it read 0 N there before)."""
+    with open_rig(f"sim:die:{LEVEL}", seed=0) as rig:
+        stage, at = pressed(rig, "die", 0.5)
+        stage.move_to_holding_depth(at[0] + 1.0, at[1], at[2])
+        tangential = rig.world.pad_tangential_force_n()
+        assert tangential[0] < -0.2, f"the gel's sideways load {tangential} N does not oppose a +x drag"

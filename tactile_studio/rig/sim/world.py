@@ -175,6 +175,8 @@ class SimWorld:
         self._gel_vadr = jnt("gel").dofadr[0]
         self._gel_id = jnt("gel").id
         self._pad_geom = self.model.geom("pad").id
+        gel_geoms = [self._pad_geom, *([] if self.bed is None else self.bed.ids)]  # what the objects touch
+        self._is_gel_geom = np.isin(np.arange(self.model.ngeom), gel_geoms)
         self._gel_k = float(self.model.jnt_stiffness[self._gel_id])
         self._gel_stop_m = self.config.gel_travel_mm * MM
         # Standard linear solid: force = k q - f k s, where the dashpot's displacement s
@@ -391,17 +393,18 @@ class SimWorld:
             return chosen[1].copy(), chosen[2].copy()
 
     def pad_tangential_force_n(self) -> np.ndarray:
-        """(2,) the x/y force that the objects exert on the gel's surface now, N."""
+        """(2,) the x/y force that the objects exert on the gel's surface now, N (the pad's, or a
+        yielding gel's tiles': the optics shear the imprint by it, gel_bench.py)."""
         d, m = self.data, self.model
         total = np.zeros(3)
         out = np.zeros(6)
         with self.lock:
-            pad = self._pad_geom
+            gel = self._is_gel_geom  # the pad, or a yielding gel's tiles
             for i in range(d.ncon):
                 c = d.contact[i]
-                if c.geom1 != pad and c.geom2 != pad:
+                if not (gel[c.geom1] or gel[c.geom2]) or c.efc_address < 0:  # not the gel's, or inactive
                     continue
                 mujoco.mj_contactForce(m, d, i, out)
                 f = c.frame.reshape(3, 3).T @ out[:3]  # world frame, along the contact's normal
-                total += f if f[2] >= 0 else -f  # on the pad: objects below push it up
+                total += f if f[2] >= 0 else -f  # on the gel: objects below push it up
         return total[:2]
