@@ -24,6 +24,7 @@ AXIS = (90, 90, 90)
 GRID = (228, 228, 228)
 MINOR_GRID = (242, 242, 242)  # the unlabelled 2..9 x 10^k lines of a log axis
 TEXT = (40, 40, 40)
+MARKER = (200, 0, 160)  # the vertical line at the step on show (a replay's time slider)
 SIZE = (390, 600)  # (H, W) px: about twice the ~280 px the jobs panel shows it at, so the text stays smooth
 LOG_MANTISSAS = ((1,), (1, 3), (1, 2, 5), (1, 2, 3, 5), (1, 2, 3, 4, 5, 6, 7, 8, 9))  # coarse to fine
 MIN_TICK_GAP = 0.09  # of the axis: log ticks closer than this crowd their labels
@@ -138,7 +139,8 @@ class Plot:
 
 
 def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", log_y: bool = False,
-                y_from_zero: bool = False, size: tuple[int, int] = SIZE, note: str | None = None) -> Plot:
+                y_from_zero: bool = False, size: tuple[int, int] = SIZE, note: str | None = None,
+                marker_x: float | None = None) -> Plot:
     """Draw ``series`` on shared axes fitted to all their points.
 
     Args:
@@ -149,6 +151,7 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
         y_from_zero: a linear y axis that starts at 0 (a distance, a cost).
         size: (H, W) of the image in pixels.
         note: a line under the title when there is nothing to draw yet (or always, if given).
+        marker_x: where to draw a vertical marker (the step on show in a replay), in x units.
     """
     h, w = size
     img = np.full((h, w, 3), BACKGROUND, np.uint8)
@@ -221,6 +224,9 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
         if s.markers or len(xy) == 1:
             for x, y in xy:
                 cv2.circle(img, (int(x), int(y)), max(3, int(5 * scale)), color, -1, cv2.LINE_AA)
+    if marker_x is not None and math.isfinite(marker_x):
+        x = int(round(float(px(np.array(min(max(float(marker_x), x0), x1))))))
+        cv2.line(img, (x, top), (x, bottom), MARKER, max(2, thick))
     if legend_row is not None:
         _draw_legend(img, series, pts, legend_row, fs, thick, scale)
     return Plot(img, x_ticks, y_ticks, frame_px=(left, top, right, bottom), legend_px=legend_row)
