@@ -45,6 +45,7 @@ from tactile_studio.studio.compare import (
     run_row,
     start_choices,
 )
+from tactile_studio.studio.playback import episode_timeline, frame_at, native_note, plots_at, run_timeline, step_text
 from tactile_studio.studio.recordings import (
     Entry,
     dataset_summary,
@@ -95,6 +96,18 @@ class ReviewPanel:
                                        visible=False)
         self.distance_plot = gui.add_image(tile(None, label="no run"), label="This run's distance to the goal",
                                            format="png", visible=False)
+        self._timeline = None  # the recording the time slider plays back (playback.Timeline)
+        self._timeline_key = None  # what it was read from: (dataset, episode) or (run,)
+        with gui.add_folder("Play back step by step"):
+            self.time = gui.add_slider("Time step", min=0, max=1, step=1, initial_value=0, disabled=True,
+                                       hint="the step on show: its frame, and a marker on the force, position "
+                                            "and action plots")
+            self.time.on_update(lambda _: self._show_time())
+            self.time_md = gui.add_markdown("Choose an episode or a run to play it back.")
+            self.time_frame = gui.add_image(tile(None, label="nothing selected"), label="Frame at this step",
+                                            format="png", visible=False)
+            self.time_plots = gui.add_image(tile(None, label="nothing selected"), label="Force, position and action",
+                                            format="png", visible=False)
         with gui.add_folder("Compare runs toward one goal"):
             self.compare_goal = gui.add_dropdown("Goal", [NO_GOALS],
                                                  hint="runs toward the same goal image, whatever made them")
@@ -246,6 +259,8 @@ class ReviewPanel:
             self.step.visible = entry is not None and entry.kind == "run"
             self.cost_plot.visible = self.distance_plot.visible = False
             self.episode.visible = entry is None or entry.kind == "dataset"
+            if entry is None or entry.kind == "model":
+                self._play(None, None)
             if entry is None:
                 self.info.content = "Collect a dataset in the Jobs tab, or run MPC, to see it here."
                 self.episode.disabled = True
@@ -261,6 +276,7 @@ class ReviewPanel:
                 return
             indices = episode_indices(entry.path)
             if not indices:
+                self._play(None, None)
                 self.episode.disabled = True
                 self.info.content = dataset_summary(entry.path) + "\n\nno complete episodes yet"
                 return
@@ -273,6 +289,8 @@ class ReviewPanel:
             strip, caption = episode_strip(entry.path, index)
             self.image.image = strip
             self.info.content = dataset_summary(entry.path) + f"\n\n{caption}"
+            stamp = workspace.mtime(opening)
+            self._play((entry.path, index, stamp), lambda: episode_timeline(entry.path, index))
         except Exception as exc:  # whatever a bad file provokes: shown in place, never a traceback
             if entry is None:
                 raise
@@ -293,6 +311,38 @@ class ReviewPanel:
                 step = min(planned, key=lambda k: abs(k - step))
             self.step.disabled = len(planned) < 2
         self.image.image, self.info.content = run_view(root, step, self._run_cache[1])
+        record = self._run_cache[1]
+        name = root.relative_to(self.state.runs_dir).as_posix() if root.is_relative_to(self.state.runs_dir) else root.name
+        self._play((root, id(record)), lambda: run_timeline(record, name))
+
+    def _play(self, key, make) -> None:
+        """Play back the recording ``key`` (read with ``make`` when it is new; None: nothing to play)."""
+        if key != self._timeline_key:
+            self._timeline_key, self._timeline = key, None if make is None else make()
+            if self._timeline is not None:
+                last = self._timeline.last_step
+                self.time.max = max(1, last)
+                self.time.value = min(int(self.time.value), last)
+                self.time.disabled = last < 1
+        self._show_time()
+
+    def _show_time(self) -> None:
+        """The step the time slider is at: its frame (native where recorded), numbers and marked plots."""
+        timeline = self._timeline
+        self.time_frame.visible = self.time_plots.visible = timeline is not None
+        if timeline is None:
+            self.time.disabled = True
+            self.time_md.content = "Choose an episode or a run to play it back."
+            return
+        try:
+            step = timeline.clip(int(self.time.value))
+            self.time_md.content = step_text(timeline, step) + "\n\n" + native_note(timeline)
+            self.time_frame.image = frame_at(timeline, step)
+            self.time_plots.image = plots_at(timeline, step)
+        except Exception as exc:  # a recording of unexpected shapes: said in place, never a traceback
+            log.warning("cannot play back %s: %s", timeline.name, exc)
+            self.time_frame.visible = self.time_plots.visible = False
+            self.time_md.content = f"cannot play back {timeline.name}: {exc}"
 
     def _plot_run(self, record) -> None:
         self.cost_plot.image, self.distance_plot.image = run_plots(record)
