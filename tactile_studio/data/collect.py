@@ -14,6 +14,7 @@ callback and stops cleanly when its cancel event is set.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing as mp
 import os
 import threading
@@ -105,8 +106,13 @@ class Cancelled(Exception):
 
 
 def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
-                    reset: ResetHook | None = None, cancel: threading.Event | None = None) -> Episode:
-    """Run one exploration episode on ``rig`` (see the module docstring) and return it."""
+                    reset: ResetHook | None = None, cancel: threading.Event | None = None,
+                    watch: Callable[[int, np.ndarray, float | None], None] | None = None) -> Episode:
+    """Run one exploration episode on ``rig`` (see the module docstring) and return it.
+
+    ``watch(step, frame, force_n)``, if given, sees every frame the episode records (native
+    size; force None where the rig measures none), as it is recorded (the studio's preview).
+    """
     cfg = cfg.for_task(rig.task)
     stage = guarded_stage(rig, cfg)
     limits = stage.limits
@@ -118,13 +124,13 @@ def collect_episode(rig: Rig, cfg: CollectConfig, rng: np.random.Generator, *,
     stage.move_to(*limits.clip(start + np.array([*jitter, 0.0])))
 
     try:
-        return _explore(rig, cfg, rng, stage, limits, background, start, cancel)
+        return _explore(rig, cfg, rng, stage, limits, background, start, cancel, watch)
     except Exception:  # a failed or cancelled episode is dropped; lift first (never after a STOP)
         lift_after_failure(stage, start[2])
         raise
 
 
-def _explore(rig, cfg, rng, stage, limits, background, start, cancel) -> Episode:
+def _explore(rig, cfg, rng, stage, limits, background, start, cancel, watch=None) -> Episode:
     """The episode's body after the reset and the move to the start (see :func:`collect_episode`)."""
 
     def check_cancel():
@@ -153,6 +159,8 @@ def _explore(rig, cfg, rng, stage, limits, background, start, cancel) -> Episode
         forces.append(np.nan if force is None else force)
         contacts.append(in_contact(rig, background, cfg, frame))
         truths.append(rig.ground_truth())
+        if watch is not None:
+            watch(len(frames) - 1, frame, force)
 
     observe()
     action = np.zeros(3)
@@ -276,7 +284,7 @@ def _worker(spec: str, root: str, cfg: CollectConfig, indices: list[int], meta: 
 def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 1, resume: bool = False,
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
             reset: ResetHook | None = None, ask: Callable[[str], None] | None = None,
-            verify: bool = False) -> Progress:
+            verify: bool = False, watch: Callable[[int, int, np.ndarray, float | None], None] | None = None) -> Progress:
     """Collect ``cfg.episodes`` episodes into ``out_dir``.
 
     Args:
@@ -295,6 +303,8 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
             :func:`~tactile_studio.data.resets.reset_for` (the simulator's reset, or rig.toml's [reset]).
         ask: how that default asks a person (``kind = "prompt"``); ``ask(message)`` returns when done.
         verify: with ``resume``, decompress and check every existing file in full (slower).
+        watch: ``watch(episode, step, frame, force_n)`` sees every frame as it is recorded
+            (one worker only; the studio's throttled preview of a collection).
 
     Returns:
         The final :class:`Progress`.
@@ -345,7 +355,9 @@ def collect(rig_spec: str, out_dir: Path, cfg: CollectConfig, *, workers: int = 
                 if cancel.is_set():
                     break
                 try:
-                    episode = collect_episode(rig, cfg, episode_rng(cfg.seed, index), reset=reset, cancel=cancel)
+                    seen = None if watch is None else functools.partial(watch, index)
+                    episode = collect_episode(rig, cfg, episode_rng(cfg.seed, index), reset=reset, cancel=cancel,
+                                              watch=seen)
                 except Cancelled:
                     break
                 write_episode(root, index, episode, meta)

@@ -36,7 +36,7 @@ from tactile_studio.studio.job_runner import Job
 log = logging.getLogger(__name__)
 
 def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int = 0, resume: bool = False,
-                     lend_rig: Callable[[], contextlib.AbstractContextManager] | None = None) -> Job:
+                     lend_rig: Callable[[], contextlib.AbstractContextManager] | None = None, watch=None) -> Job:
     """Data collection (the paper's random exploration) into ``out_dir``.
 
     Args:
@@ -49,6 +49,8 @@ def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int =
         lend_rig: for hardware, the studio's :meth:`StudioState.lend_rig`: the studio closes
             the devices so that collection can open them, and reopens them afterwards. The
             job then holds the hardware lock, so no jog can interleave.
+        watch: a :class:`~tactile_studio.studio.watch.CollectionWatch` that sees every frame the
+            collection records (the live view's preview), from the job's start to its end.
     """
     from tactile_studio.data.collect import CollectConfig, Progress, collect
 
@@ -60,9 +62,15 @@ def make_collect_job(rig_spec: str, out_dir: Path, episodes: int, *, seed: int =
                       "text": f"{p.done}/{p.total} episodes ({p.episodes_per_s:.1f} ep/s)"})
 
         lent = lend_rig() if lend_rig is not None else contextlib.nullcontext()
-        with lent:
-            final = collect(rig_spec, Path(out_dir), cfg, workers=1, resume=resume, progress=on_progress,
-                            cancel=cancel)
+        if watch is not None:
+            watch.begin(episodes)
+        try:
+            with lent:
+                final = collect(rig_spec, Path(out_dir), cfg, workers=1, resume=resume, progress=on_progress,
+                                cancel=cancel, watch=None if watch is None else watch.observe)
+        finally:
+            if watch is not None:
+                watch.end()
         return {"dataset": str(out_dir), "episodes": final.done, "total": final.total,
                 "written": final.written_now, "elapsed_s": final.elapsed_s}
 

@@ -190,7 +190,8 @@ class JobsPanel:
         name = check_name("dataset", name)
         hardware = not self.state.is_simulated
         return self._defs.make_collect_job(spec, self.state.datasets_dir / name, int(self.collect_episodes.value),
-                                           lend_rig=self.state.lend_rig if hardware else None)
+                                           lend_rig=self.state.lend_rig if hardware else None,
+                                           watch=None if hardware else self.state.collection)
 
     def _datasets(self) -> list[str]:
         """Datasets whose manifest reads (a bad one is listed as skipped in the Review tab)."""

@@ -274,6 +274,9 @@ class LivePanel:
         self._ticks = 0  # render-thread calls, frame or not (the goal view draws on every GOAL_VIEW_EVERY-th)
         self.goal_view = GoalView(gui, native_size)
         self.goals_state = None
+        # a collection on its own simulated rig: its throttled preview replaces the studio's frames
+        self.watch = getattr(state, "collection", None)
+        self._preview = None  # the collection's frame on show
         if state is not None:
             self.follow_goals(state)
 
@@ -305,6 +308,8 @@ class LivePanel:
         self._ticks += 1
         if self.goals_state is not None and self._ticks % GOAL_VIEW_EVERY == 1:
             self.goal_view.update(sample)
+        if self._show_preview():
+            return
         if sample.frame is None:
             text = NO_FRAME_TEXT.get(sample.stage_state, NO_FRAME_TEXT["lent"])
             if self._placeholder != text:  # the same picture 30 times a second would only load the link
@@ -324,6 +329,22 @@ class LivePanel:
         self.model.image = cv2.resize(small, (64 * MODEL_SCALE, 48 * MODEL_SCALE), interpolation=cv2.INTER_NEAREST)
         self._set_contact(contact_text(sample.force_n, frame, background))
         self.frames_shown += 1
+
+    def _show_preview(self) -> bool:
+        """Show a running collection's newest frame (throttled by the watch) and where it is; False: none."""
+        preview = None if self.watch is None else self.watch.preview()
+        if preview is None:
+            self._preview = None
+            return False
+        if preview is not self._preview:
+            self._preview = preview
+            self.frame.image = preview.frame
+            small = to_model_image(preview.frame)
+            self.model.image = cv2.resize(small, (64 * MODEL_SCALE, 48 * MODEL_SCALE),
+                                          interpolation=cv2.INTER_NEAREST)
+            self.frames_shown += 1
+        self._set_contact(preview.text())
+        return True
 
     def _set_contact(self, text: str) -> None:
         if text != self._contact_text:  # markdown updates only when the number changes

@@ -35,6 +35,7 @@ from tactile_studio.rig.base import lift_after_failure
 from tactile_studio.rig.guard import FALLBACK_MAX_FEED_MM_MIN, GuardedStage
 from tactile_studio.studio.machine import MachineState, StopHistory, machine_state
 from tactile_studio.studio.motion import HardwareLock, Jog, MotionWorker, driver_of
+from tactile_studio.studio.watch import CollectionWatch
 from tactile_studio.wording import for_studio
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,8 @@ class StudioState(MotionWorker):
         self.limits = rig.stage.limits
         self.start_mm = rig.start_mm
         self.native_size: tuple[int, int] = tuple(rig.sensor.native_size)  # type: ignore[assignment]
+        # what a collection on its own simulated rig records, for the live view (studio/watch.py)
+        self.collection = CollectionWatch()
         self.workspace = Path(workspace)
         check_directory_path(self.workspace, option="--workspace", what="the studio's workspace folder "
                              "(it is created if missing)")
