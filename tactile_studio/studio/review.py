@@ -16,6 +16,11 @@ final frames side by side and the distance to the goal per step of every run in 
 a simulated rig it also runs the chosen controllers toward that goal from one start (a run's
 seed, or a fresh one), so that they can be compared fairly.
 
+An episode or a run is also played back step by step ("Time step" slider,
+:mod:`~tactile_studio.studio.playback`): the frame at the step (the native frame where the
+recording kept them, else the 48x64 frame, and it says which) and force, position and action
+plots with a marker at the step.
+
 A model shows the validation film strip and the numbers ``tactile-studio train`` leaves
 beside it (``strip.png``, ``eval.json``), and the task it was trained on.
 
