@@ -95,6 +95,9 @@ def test_the_time_slider_plays_an_episode_with_its_native_frames(page):
                                        r"force 1\.50 N, action \(\+1\.00, \+0\.00, -0\.10\) mm")).first).to_be_visible()
     expect(page.get_by_text("full size: the native 128x96 frames recorded with this episode").first).to_be_visible()
     _frame_width(page, 128)
+    plots = page.locator('xpath=//*[normalize-space(text())="Force, position and action"]/following::img[1]')
+    expect(plots).to_be_visible()
+    assert plots.evaluate("img => img.naturalWidth") == 600  # three plots of 600 px, one above the other
     time.sleep(0.3)
     page.screenshot(path="/tmp/review_time_slider.png", full_page=True)
 

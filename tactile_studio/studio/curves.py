@@ -140,7 +140,7 @@ class Plot:
 
 def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", log_y: bool = False,
                 y_from_zero: bool = False, size: tuple[int, int] = SIZE, note: str | None = None,
-                marker_x: float | None = None) -> Plot:
+                marker_x: float | None = None, empty: str = "waiting for the first points") -> Plot:
     """Draw ``series`` on shared axes fitted to all their points.
 
     Args:
@@ -152,6 +152,7 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
         size: (H, W) of the image in pixels.
         note: a line under the title when there is nothing to draw yet (or always, if given).
         marker_x: where to draw a vertical marker (the step on show in a replay), in x units.
+        empty: what the plot says when there are no points.
     """
     h, w = size
     img = np.full((h, w, 3), BACKGROUND, np.uint8)
@@ -162,7 +163,7 @@ def plot_curves(series: Sequence[Series], *, title: str, xlabel: str = "step", l
     if note:
         cv2.putText(img, note, (int(12 * scale), int(66 * scale)), FONT, fs * 0.9, (110, 110, 110), 1, cv2.LINE_AA)
     if not any(len(p) for p in pts):
-        text = "waiting for the first points"
+        text = empty
         tw = cv2.getTextSize(text, FONT, fs, thick)[0][0]
         cv2.putText(img, text, ((w - tw) // 2, h // 2), FONT, fs, (150, 150, 150), thick, cv2.LINE_AA)
         return Plot(img, [], [])

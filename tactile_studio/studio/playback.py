@@ -109,7 +109,7 @@ def plots_at(timeline: Timeline, step: int) -> np.ndarray:
     step = timeline.clip(step)
     frames = np.arange(timeline.last_step + 1, dtype=float)
     if timeline.force is None:
-        force = plot_curves([], title="force [N]", size=PLOT_SIZE, note="force not recorded").image
+        force = plot_curves([], title="force [N]", size=PLOT_SIZE, empty="force not recorded").image
     else:
         force = plot_curves([Series("force", frames, timeline.force)], title="force [N]", y_from_zero=True,
                             size=PLOT_SIZE, marker_x=step).image
