@@ -87,3 +87,18 @@ def test_the_plots_are_marked_at_the_step(tmp_path):
 def test_a_step_outside_the_recording_is_clipped(tmp_path, step):
     timeline = episode_timeline(synthetic_dataset(tmp_path / "d", native=False), 0)
     assert step_text(timeline, step).startswith(f"**step {0 if step < 0 else T}**")
+
+
+def test_a_run_plays_back_with_its_native_frames_where_recorded():
+    from types import SimpleNamespace
+
+    from tactile_studio.studio.playback import run_timeline
+
+    frames = np.zeros((3, 48, 64, 3), np.uint8)
+    arrays = {"frames": frames, "positions_mm": np.zeros((3, 3)), "actions_mm": np.ones((2, 3)),
+              "force_n": np.full(3, np.nan)}
+    plain = run_timeline(SimpleNamespace(arrays=arrays), "mpc-1")
+    assert plain.force is None and "force not recorded" in step_text(plain, 0)  # all NaN: no force sensor
+    assert "48x64 frame upscaled" in native_note(plain) and "of run mpc-1 (steps 0-2)" in step_text(plain, 2)
+    native = run_timeline(SimpleNamespace(arrays={**arrays, "native": np.zeros((3, 240, 320, 3), np.uint8)}), "m")
+    assert frame_at(native, 1).shape[1] == 320 and "native 320x240 frames recorded with this run" in native_note(native)
