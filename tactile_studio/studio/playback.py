@@ -71,8 +71,9 @@ def native_note(timeline: Timeline) -> str:
     if timeline.native is not None:
         h, w = timeline.native.shape[1:3]
         return f"full size: the native {w}x{h} frames recorded with this {timeline.name.split()[0]}"
-    return ("full size: the 48x64 frame upscaled (native frames were not recorded: "
-            "collect or run with save_native to keep them)")
+    how = "`tactile-studio collect --native` keeps them" if timeline.name.startswith("episode") \
+        else "the run kept none: RunConfig.save_native"
+    return f"full size: the 48x64 frame upscaled (native frames were not recorded; {how})"
 
 
 def frame_at(timeline: Timeline, step: int) -> np.ndarray:
