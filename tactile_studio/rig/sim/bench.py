@@ -94,12 +94,11 @@ class GelBench:
     shear_modulus_mpa: float = 0.1
     thickness_mm: float = 2.0
     max_shear_mm: float = 1.0  # the surface cannot shear further than about half its thickness
-    # Whether the layer yields: a compliant, conforming layer (gel_bed.py) instead of a rigid
-    # plate on the gel's spring. Off on the bench level until its datasets and bundled models
-    # are collected and trained again on it; the ``yielding`` level switches it on.
+    # Whether the layer yields: an elastic foundation of K = E / h = 3 G / h (gel_bed.py) sampled
+    # by tiles (their pitch is the object's: SimTask.gel_tile_pitch_mm), instead of a rigid plate
+    # on the gel's spring. Off on the bench level until its datasets and bundled models are
+    # collected and trained again on it; the ``yielding`` level switches it on.
     yields: bool = False
-    # The layer yields (gel_bed.py): an elastic foundation of K = E / h = 3 G / h, sampled by
-    # tiles (their pitch is the object's: SimTask.gel_tile_pitch_mm).
     # The backing's mount and load cell, in series with the layer: stiff enough that the layer
     # carries the compliance (a die face pressed flat: 5.8 N/mm of layer, 50 of mount), and a
     # mass that keeps that spring stable at the physics' 2 ms step. Numerical, not sourced: a

@@ -58,16 +58,16 @@ APPROACH_MM = 1.0
 SHARE_EVERY_S = 0.02
 
 
-def tile_grid(pad_half_mm: tuple[float, float], pitch_mm: float) -> tuple[np.ndarray, float, float]:
-    """The tiles' centres (N, 2) in mm on the pad, and the actual pitch in x and y (the pad's
-    size divided into whole tiles nearest ``pitch_mm``)."""
+def tile_grid(pad_half_mm: tuple[float, float], pitch_mm: float) -> tuple[np.ndarray, tuple[int, int], tuple[float, float]]:
+    """The tiles' centres (N, 2) in mm on the pad (x-major), their counts in x and y, and the
+    actual pitch in x and y (the pad's size divided into whole tiles nearest ``pitch_mm``)."""
     hx, hy = pad_half_mm
     nx, ny = max(1, round(2 * hx / pitch_mm)), max(1, round(2 * hy / pitch_mm))
     px, py = 2 * hx / nx, 2 * hy / ny
     cx = -hx + (np.arange(nx) + 0.5) * px
     cy = -hy + (np.arange(ny) + 0.5) * py
     centres = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
-    return centres, px, py
+    return centres, (nx, ny), (px, py)
 
 
 def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, touching: tuple[str, ...],
@@ -78,7 +78,7 @@ def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, to
     ``condim``. Explicit pairs, because only a pair has a friction reference of its own
     (``solreffriction``): the tile's soft normal time constant would let its friction creep.
     The pairs' normal time constants are set after compiling (:class:`TileBed`)."""
-    centres, px, py = tile_grid(pad_half_mm, pitch_mm)
+    centres, _, (px, py) = tile_grid(pad_half_mm, pitch_mm)
     half_h = gel.thickness_mm / 2 * MM
     tiles = "".join(
         f'\n        <geom name="tile{i}" type="box" size="{px / 2 * MM} {py / 2 * MM} {half_h}" '
@@ -91,6 +91,11 @@ def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, to
         f'solreffriction="{FRICTION_TIME_CONSTANT_S} 1" gap="{APPROACH_MM * MM}"/>'
         for i in range(len(centres)) for name in touching)
     return tiles, f"\n  <contact>{pairs}\n  </contact>"
+
+
+def _depths(distances_mm: np.ndarray) -> np.ndarray:
+    """How far each tile is pushed in, mm, from its signed distance to the object (0 where apart)."""
+    return np.clip(-distances_mm, 0.0, None)
 
 
 class TileBed:
@@ -120,8 +125,7 @@ class TileBed:
         self._rest_z = model.geom_pos[self.ids, 2].copy()
         self._pair_tile = np.maximum(self._index[model.pair_geom1], self._index[model.pair_geom2])  # each pair's tile
         hx, hy = pad_half_mm
-        _, px, py = tile_grid(pad_half_mm, pitch_mm)
-        self._nx, self._ny = round(2 * hx / px), round(2 * hy / py)
+        _, (self._nx, self._ny), (px, py) = tile_grid(pad_half_mm, pitch_mm)
         n = self.SAMPLES
         self.grid = PixelGrid(x_mm=-hx + (np.arange(self._nx * n) + 0.5) * px / n,
                               y_mm=hy - (np.arange(self._ny * n) + 0.5) * py / n)
@@ -173,7 +177,7 @@ class TileBed:
 
     def depths_mm(self, data: mujoco.MjData) -> np.ndarray:
         """(N,) how far each tile's contact surface is pushed in now, mm (0 untouched)."""
-        return np.maximum(0.0, -np.minimum(self.distances_mm(data), 0.0))
+        return _depths(self.distances_mm(data))
 
     def _follow_field(self, near: np.ndarray, touched: np.ndarray, depth: np.ndarray,
                       lowered_mm: Callable[[PixelGrid], np.ndarray]) -> None:
@@ -212,7 +216,7 @@ class TileBed:
         f = gel.relaxed_fraction
         s = self.dashpot_mm
         dist = self.distances_mm(data)
-        depth = np.maximum(0.0, -np.minimum(dist, 0.0))
+        depth = _depths(dist)
         touched = dist < 0
         near = np.isfinite(dist)
         self._since_share_s += dt_s

@@ -162,10 +162,11 @@ class SimWorld:
         self.config = config or PhysicsConfig()
         self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
         self.bed: TileBed | None = None
+        pad_gel = gel  # the gel whose relaxation acts on the pad's spring
         if gel is not None and gel.yields:  # one contact per tile: its force is the foundation's, K x area x depth
             self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
             self.bed = TileBed(self.model, gel, pad_half_mm, task.gel_tile_pitch_mm, task.object_body)
-            gel = None  # the tiles relax; the pad's spring is the stiff mount
+            pad_gel = None  # the tiles relax; the pad's spring is the stiff mount
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         jnt = self.model.joint
@@ -181,8 +182,8 @@ class SimWorld:
         self._gel_stop_m = self.config.gel_travel_mm * MM
         # Standard linear solid: force = k q - f k s, where the dashpot's displacement s
         # follows q with the relaxation time; applied as the gel joint's spring reference.
-        self._relax_fraction = gel.relaxed_fraction if gel is not None else 0.0
-        self._relax_s = gel.relaxation_s if gel is not None else math.inf
+        self._relax_fraction = pad_gel.relaxed_fraction if pad_gel is not None else 0.0
+        self._relax_s = pad_gel.relaxation_s if pad_gel is not None else math.inf
         self._dashpot_m = 0.0
         self._history: deque | None = None
         if history_s > 0:

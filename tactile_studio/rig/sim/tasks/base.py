@@ -84,6 +84,8 @@ class SimTask(ABC):
     # A yielding gel's tiles: a third or less of the object's contact across (a ball's 4 mm, a
     # stick's bumps); a die's faces, 9.5 mm a side, take 3 mm (half the contacts to collide).
     gel_tile_pitch_mm: float = 2.0
+    start_mm: tuple[float, float, float]  # a safe pose just above the object
+    limits: Limits
 
     @property
     def gel_load_area_mm2(self) -> float:
@@ -91,8 +93,6 @@ class SimTask(ABC):
         stiffest the gel can be against it (the contact guard sizes its sub-steps on that).
         By default the whole pad; each task gives its own."""
         return math.inf
-    start_mm: tuple[float, float, float]  # a safe pose just above the object
-    limits: Limits
 
     @abstractmethod
     def assets_xml(self) -> str:

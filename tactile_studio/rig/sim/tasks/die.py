@@ -201,7 +201,6 @@ class DieTask(SimTask):
         np.maximum(out, 0.0, out=out)
         return out
 
-
     def bed_field_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         """The die's penetration of the gel without its engraving (0.35 mm numerals), for the
         yielding gel's physics: a convex body's top is the lowest of its upward faces' planes,
