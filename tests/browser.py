@@ -35,6 +35,18 @@ def chromium_context(profile_dir: Path, extra_args: tuple[str, ...] = ()):
             context.close()
 
 
+@contextlib.contextmanager
+def studio_in_browser(url: str, profile_dir: Path, timeout_ms: int, ready_button: str = "STOP"):
+    """A page on the studio at ``url`` in a fresh chromium (:func:`studio_page`), with playwright's
+    assertions waiting ``timeout_ms`` (their default is 5 s) until the context closes."""
+    playwright_api.expect.set_options(timeout=timeout_ms)
+    try:
+        with chromium_context(profile_dir) as context:
+            yield studio_page(context, url, timeout_ms, ready_button=ready_button)
+    finally:
+        playwright_api.expect.set_options(timeout=None)
+
+
 def studio_page(context, url: str, timeout_ms: int, ready_button: str = "STOP"):
     """The context's first page on the studio at ``url``, once its ``ready_button`` is drawn."""
     page = context.pages[0] if context.pages else context.new_page()
@@ -42,3 +54,10 @@ def studio_page(context, url: str, timeout_ms: int, ready_button: str = "STOP"):
     page.goto(url)
     page.get_by_role("button", name=ready_button).wait_for()
     return page
+
+
+def upload_goal(page, path: Path) -> None:
+    """Upload the image at ``path`` through the Goals tab's "Upload goal image" button."""
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name="Upload goal image").click()
+    chooser.value.set_files(str(path))

@@ -17,17 +17,11 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from tactile_studio.control.episode import RigSession, RunConfig
-from tactile_studio.control.goals import GoalStore, capture_truth
-from tactile_studio.rig import open_rig
-from tactile_studio.studio import job_defs
 from tactile_studio.studio.app import Studio, StudioConfig
-from tactile_studio.studio.job_runner import JobRunner
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
-from tests.support import free_port, wait_until
+from tests.browser import playwright_api, studio_in_browser  # skips this module without a browser
+from tests.support import ball_goal_and_runs, free_port, wait_until
 
 expect = playwright_api.expect
 WAIT_MS = 90_000  # a busy shared machine
@@ -37,21 +31,7 @@ WAIT_MS = 90_000  # a busy shared machine
 def workspace(tmp_path_factory):
     """A goal and three runs toward it: two from seeds 11 and 12, one as recorded before issue 25."""
     root = tmp_path_factory.mktemp("workspace")
-    rig = open_rig("sim:ball")
-    try:
-        RigSession(rig, RunConfig()).start(np.random.default_rng(3))
-        store = GoalStore(root / "goals")
-        store.save(rig.sensor.read(), name="ball-goal", position_mm=rig.stage.position_mm, rig=rig.spec,
-                   task=rig.task, truth=capture_truth(rig))
-        for name, seed in (("centroid-a", 11), ("centroid-b", 12)):
-            runner = JobRunner()
-            runner.submit(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2,
-                                                     run_dir=root / "runs" / name, seed=seed))
-            status = runner.wait(120)
-            assert status.state == "done", status.error
-            time.sleep(0.02)  # distinct modification times: the table lists the runs oldest first
-    finally:
-        rig.close()
+    ball_goal_and_runs(root, {"centroid-a": 11, "centroid-b": 12})
     old = root / "runs" / "old"
     shutil.copytree(root / "runs" / "centroid-a", old)
     meta = json.loads((old / "run.json").read_text())
@@ -69,10 +49,8 @@ def studio(workspace):
 
 @pytest.fixture(scope="module")
 def page(studio, tmp_path_factory):
-    expect.set_options(timeout=WAIT_MS)
-    with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
-        yield studio_page(context, studio.url, WAIT_MS)
-    expect.set_options(timeout=None)
+    with studio_in_browser(studio.url, tmp_path_factory.mktemp("chromium-profile"), WAIT_MS) as pg:
+        yield pg
 
 
 def _start_l2(workspace: Path, name: str) -> float:

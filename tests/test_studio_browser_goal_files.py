@@ -15,7 +15,12 @@ import numpy as np
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
+from tests.browser import (  # skips this module without a browser
+    chromium_context,
+    playwright_api,
+    studio_page,
+    upload_goal,
+)
 from tests.support import free_port, wait_until  # noqa: E402
 
 expect = playwright_api.expect
@@ -52,12 +57,6 @@ def png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
-def upload(page, path: Path) -> None:
-    with page.expect_file_chooser() as chooser:
-        page.get_by_role("button", name="Upload goal image").click()
-    chooser.value.set_files(str(path))
-
-
 def preview(page):
     return page.locator('xpath=//*[normalize-space(text())="Uploaded image (not a goal yet)"]/following::img[1]')
 
@@ -69,7 +68,7 @@ def goal_files(studio) -> set[str]:
 def test_an_upload_is_saved_under_the_name_typed(studio, page, tmp_path):
     frame = studio.state.sample().background.copy()
     frame[100:140, 140:180] //= 2  # a patch, as a contact makes
-    upload(page, png(tmp_path / "first try.png", frame))
+    upload_goal(page, png(tmp_path / "first try.png", frame))
     expect(preview(page)).to_be_visible(timeout=WAIT_MS)
     name = page.locator('xpath=//label[normalize-space()="Goal name"]/following::input[1]')
     expect(name).to_have_value("first-try")  # from the file name
@@ -102,7 +101,7 @@ def test_delete_moves_the_goal_to_the_trash_and_undo_brings_it_back(studio, page
     ("text", "not an image"),
 ])
 def test_a_refused_upload_clears_the_previous_preview(studio, page, tmp_path, bad, why):
-    upload(page, png(tmp_path / "good.png", studio.state.sample().background))
+    upload_goal(page, png(tmp_path / "good.png", studio.state.sample().background))
     expect(preview(page)).to_be_visible(timeout=WAIT_MS)
     expect(page.get_by_role("button", name="Use as goal")).to_be_visible()
     if bad == "tiny":
@@ -110,7 +109,7 @@ def test_a_refused_upload_clears_the_previous_preview(studio, page, tmp_path, ba
     else:
         path = tmp_path / "notes.png"
         path.write_bytes(b"hello, I am a text file")
-    upload(page, path)
+    upload_goal(page, path)
     expect(page.locator("p", has_text="Upload refused").first).to_contain_text(why, timeout=WAIT_MS)
     expect(preview(page)).to_be_hidden()
     expect(page.get_by_role("button", name="Use as goal")).to_be_hidden()

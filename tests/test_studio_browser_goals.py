@@ -20,7 +20,12 @@ import numpy as np
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
+from tests.browser import (  # skips this module without a browser
+    chromium_context,
+    playwright_api,
+    studio_page,
+    upload_goal,
+)
 from tests.support import free_port, wait_until  # noqa: E402
 
 expect = playwright_api.expect
@@ -216,16 +221,10 @@ def _png(path: Path, rgb: np.ndarray) -> Path:
     return path
 
 
-def _upload(page, path: Path) -> None:
-    with page.expect_file_chooser() as chooser:
-        page.get_by_role("button", name="Upload goal image").click()
-    chooser.value.set_files(str(path))
-
-
 def test_an_upload_is_previewed_and_a_goal_only_when_accepted(studio, page, tmp_path):
     page.get_by_role("tab", name="Goals").click()
     noise = _png(tmp_path / "noise.png", np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8))
-    _upload(page, noise)
+    upload_goal(page, noise)
     expect(page.locator("p", has_text="passed the checks").first).to_be_visible()
     expect(page.locator("li", has_text="may not be a tactile frame").first).to_be_visible()
     preview = page.locator('xpath=//*[normalize-space(text())="Uploaded image (not a goal yet)"]/following::img[1]')
@@ -239,7 +238,7 @@ def test_an_upload_is_previewed_and_a_goal_only_when_accepted(studio, page, tmp_
     # a file over the cap is refused as soon as the browser announces it
     big = tmp_path / "huge.png"
     big.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(33 * 2**20))
-    _upload(page, big)
+    upload_goal(page, big)
     expect(page.locator("p", has_text="Upload refused").first).to_contain_text("before they are received")
     assert not (studio.state.goals_dir / "huge.json").exists()
     page.get_by_label("Active goal").click()

@@ -13,17 +13,11 @@ from __future__ import annotations
 import re
 import time
 
-import numpy as np
 import pytest
 
-from tactile_studio.control.episode import RigSession, RunConfig
-from tactile_studio.control.goals import GoalStore, capture_truth
-from tactile_studio.rig import open_rig
-from tactile_studio.studio import job_defs
 from tactile_studio.studio.app import Studio, StudioConfig
-from tactile_studio.studio.job_runner import JobRunner
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
-from tests.support import free_port, wait_until
+from tests.browser import playwright_api, studio_in_browser  # skips this module without a browser
+from tests.support import ball_goal_and_runs, free_port, wait_until
 from tests.test_studio_playback import synthetic_dataset
 
 expect = playwright_api.expect
@@ -34,31 +28,17 @@ WAIT_MS = 90_000  # a busy shared machine
 def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("workspace")
     synthetic_dataset(root / "datasets" / "known", native=True)
-    rig = open_rig("sim:ball")
-    try:
-        RigSession(rig, RunConfig()).start(np.random.default_rng(3))
-        store = GoalStore(root / "goals")
-        store.save(rig.sensor.read(), name="ball-goal", position_mm=rig.stage.position_mm, rig=rig.spec,
-                   task=rig.task, truth=capture_truth(rig))
-        runner = JobRunner()
-        runner.submit(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2,
-                                                 run_dir=root / "runs" / "centroid-a", seed=11))
-        status = runner.wait(120)
-        assert status.state == "done", status.error
-    finally:
-        rig.close()
+    ball_goal_and_runs(root, {"centroid-a": 11})
     return root
 
 
 @pytest.fixture(scope="module")
 def page(workspace, tmp_path_factory):
     studio = Studio(StudioConfig(rig="sim:ball", port=free_port(), workspace=workspace)).start()
-    expect.set_options(timeout=WAIT_MS)
     try:
-        with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
-            yield studio_page(context, studio.url, WAIT_MS)
+        with studio_in_browser(studio.url, tmp_path_factory.mktemp("chromium-profile"), WAIT_MS) as pg:
+            yield pg
     finally:
-        expect.set_options(timeout=None)
         studio.close()
 
 

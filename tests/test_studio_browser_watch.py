@@ -15,7 +15,7 @@ import re
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
+from tests.browser import playwright_api, studio_in_browser  # skips this module without a browser
 from tests.support import free_port, wait_until
 
 expect = playwright_api.expect
@@ -33,12 +33,8 @@ def studio(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def page(studio, tmp_path_factory):
-    expect.set_options(timeout=WAIT_MS)
-    try:
-        with chromium_context(tmp_path_factory.mktemp("chromium-profile")) as context:
-            yield studio_page(context, studio.url, WAIT_MS)
-    finally:
-        expect.set_options(timeout=None)
+    with studio_in_browser(studio.url, tmp_path_factory.mktemp("chromium-profile"), WAIT_MS) as pg:
+        yield pg
 
 
 def _sensor_src(page) -> str:

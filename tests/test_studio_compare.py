@@ -26,8 +26,8 @@ from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.compare import compare_table, group_runs, run_row
 from tactile_studio.studio.goal_runs import RunGoal, load_run_goal, start_face_warning
-from tactile_studio.studio.job_runner import JobRunner
 from tactile_studio.studio.recordings import run_rows, run_summary
+from tests.support import run_job
 
 
 class Push:
@@ -43,14 +43,6 @@ class Push:
 
     def act(self, obs) -> ControlStep:
         return ControlStep(action_mm=self.action_mm.copy())
-
-
-def _done(job):
-    runner = JobRunner()
-    runner.submit(job)
-    status = runner.wait(120)
-    assert status.state == "done", status.error
-    return status
 
 
 def _goal_on(rig, store: GoalStore, name: str, seed: int):
@@ -101,7 +93,7 @@ def test_every_run_records_its_start_by_the_final_metrics_formula(tmp_path):
         runs = tmp_path / "runs"
         goal_path = store.folder / "ball-goal.png"
         for name, seed in (("a", 7), ("b", 7), ("c", 8)):
-            _done(job_defs.make_centroid_job(rig, goal_path, steps=1, run_dir=runs / name, seed=seed))
+            run_job(job_defs.make_centroid_job(rig, goal_path, steps=1, run_dir=runs / name, seed=seed))
     finally:
         rig.close()
     a, b, c = (read_run(runs / n) for n in "abc")
@@ -162,7 +154,7 @@ def test_a_die_goal_on_the_start_face_is_marked_in_the_run_and_in_compare(tmp_pa
         job_defs.make_centroid_job(rig, store.folder / "die-start.png", steps=1, run_dir=tmp_path / "runs" / "die-0",
                                    seed=5).run(lines.append, threading.Event())
         assert "(warning: goal 'die-start' shows face" in lines[0]["text"]  # said as the run starts
-        status = _done(job_defs.make_centroid_job(rig, store.folder / "die-start.png", steps=1,
+        status = run_job(job_defs.make_centroid_job(rig, store.folder / "die-start.png", steps=1,
                                                   run_dir=tmp_path / "runs" / "die-1", seed=5))
     finally:
         rig.close()
@@ -203,13 +195,13 @@ def test_compare_runs_each_chosen_controller_from_the_same_start(tmp_path):
     runs = tmp_path / "runs"
     try:
         _goal_on(rig, store, "ball-goal", seed=3)
-        _done(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2, run_dir=runs / "first", seed=7))
+        run_job(job_defs.make_centroid_job(rig, store.folder / "ball-goal.png", steps=2, run_dir=runs / "first", seed=7))
         rows = next(iter(group_runs(run_rows(runs)).values()))
         choices = start_choices(rows)
         assert list(choices.values()) == [7, None] and NEW_START in choices
         assert next(iter(choices)).startswith("run 1's start (centroid, seed 7, ")
         goal = run_goal_of(read_run(runs / "first"), "ball-goal")
-        status = _done(job_defs.make_same_start_job(rig, goal, ["centroid", "mpc"], seed=7, steps=1, runs_dir=runs))
+        status = run_job(job_defs.make_same_start_job(rig, goal, ["centroid", "mpc"], seed=7, steps=1, runs_dir=runs))
     finally:
         rig.close()
     assert len(status.result["runs"]) == 2 and status.result["seed"] == 7

@@ -19,17 +19,9 @@ from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
 from tactile_studio.studio import job_defs
 from tactile_studio.studio.compare import compare_table, compare_view, distance_curve, group_runs, run_row
-from tactile_studio.studio.job_runner import JobRunner
 from tactile_studio.studio.recordings import list_entries, run_rows, run_view
 from tactile_studio.studio.workspace import goal_digest
-
-
-def _run(job):
-    runner = JobRunner()
-    runner.submit(job)
-    status = runner.wait(120)
-    assert status.state == "done", status.error
-    return status
+from tests.support import run_job
 
 
 @pytest.fixture
@@ -62,8 +54,8 @@ def test_runs_toward_a_captured_goal_report_mm_and_compare_side_by_side(ball_goa
     rig, store, goal = ball_goal
     runs = tmp_path / "runs"
     goal_path = store.folder / "ball-goal.png"
-    centroid = _run(job_defs.make_centroid_job(rig, goal_path, steps=3, run_dir=runs / "centroid-1", seed=0))
-    mpc = _run(job_defs.make_mpc_job(rig, goal_path, None, steps=2, cem_samples=10, cem_iters=1,
+    centroid = run_job(job_defs.make_centroid_job(rig, goal_path, steps=3, run_dir=runs / "centroid-1", seed=0))
+    mpc = run_job(job_defs.make_mpc_job(rig, goal_path, None, steps=2, cem_samples=10, cem_iters=1,
                                      run_dir=runs / "mpc-1", seed=0))
     for status in (centroid, mpc):
         assert isinstance(status.result["l2_mm"], float) and status.result["goal"] == "ball-goal"
@@ -102,7 +94,7 @@ def test_an_uploaded_goal_has_no_truth_and_its_run_says_so(tmp_path):
         RigSession(rig, RunConfig()).start(np.random.default_rng(5))
         store = GoalStore(tmp_path / "goals")
         store.save(rig.sensor.read(), name="up", rig=rig.spec, source="upload", task="ball")
-        status = _run(job_defs.make_centroid_job(rig, store.folder / "up.png", steps=1, run_dir=tmp_path / "r",
+        status = run_job(job_defs.make_centroid_job(rig, store.folder / "up.png", steps=1, run_dir=tmp_path / "r",
                                                  seed=0))
     finally:
         rig.close()
