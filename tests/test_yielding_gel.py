@@ -138,3 +138,22 @@ def test_a_drag_loads_the_gel_sideways_so_the_imprint_shears():
         stage.move_to_holding_depth(at[0] + 1.0, at[1], at[2])
         tangential = rig.world.pad_tangential_force_n()
         assert tangential[0] < -0.2, f"the gel's sideways load {tangential} N does not oppose a +x drag"
+
+
+@pytest.mark.parametrize("task", ["ball", "stick", "die"])
+def test_the_pool_of_pairs_never_leaves_a_pressed_tile_without_one(task):
+    """The bed points a small pool of contact pairs at the tiles the object can reach before the
+    next update (gel_bed.py): through the paper's random exploration (lifts, presses, a stick
+    springing back from its stop, a die tipping) no tile is ever pressed without a pair, and
+    fewer than half the tiles have one at once. (Without the sideways reach, REACH_SIDEWAYS_MM,
+    the stick's springing back met tiles with no pair: 4 in 5 episodes.)"""
+    from tactile_studio.data.collect import CollectConfig, collect_episode, episode_rng
+
+    with open_rig(f"sim:{task}:{LEVEL}", seed=0) as rig:
+        bed = rig.world.bed
+        most_live = 0
+        for i in range(3):
+            collect_episode(rig, CollectConfig(episodes=1), episode_rng(0, i))
+            most_live = max(most_live, int(bed.live.sum()))
+        assert bed.missed == 0, f"{bed.missed} updates found a pressed tile with no pair"
+        assert 0 < most_live < len(bed.ids) / 2, f"{most_live} of {len(bed.ids)} tiles had pairs at once"

@@ -25,8 +25,8 @@ import numpy as np
 
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.sim.bench import GelBench
-from tactile_studio.rig.sim.gel_bed import TileBed, bed_xml
-from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, SimTask
+from tactile_studio.rig.sim.gel_bed import TileBed, bed_xml, pool_size
+from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, PixelGrid, SimTask
 
 MM = 1e-3  # metres per millimetre
 GEL_STIFFNESS_N_PER_MM = 3.3  # the simulated gel: 0.3 mm -> 1 N, 1.5 mm -> 5 N (the contact guard sizes its steps on it)
@@ -64,17 +64,19 @@ class PhysicsConfig:
             raise ConfigError(f"PhysicsConfig.settle_s must be >= 0, got {self.settle_s!r}")
 
 
-def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float], gel: GelBench | None) -> str:
-    """The world's MJCF. A yielding ``gel`` (``GelBench.yields``): a tile bed on the pad, the pad's
-    spring its stiff mount (gel_bed.py); else the pad itself is the gel's surface, its spring the gel."""
+def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float], gel: GelBench | None,
+               pool: int = 0) -> str:
+    """The world's MJCF. A yielding ``gel`` (``GelBench.yields``): a tile bed on the pad with a pool
+    of ``pool`` contact pairs, the pad's spring its stiff mount (gel_bed.py); else the pad itself is
+    the gel's surface, its spring the gel."""
     pad_mass = cfg.pad_mass_kg
     k = cfg.gel_stiffness_n_per_mm * 1000.0
-    pad_z, tiles, pairs = 0.002, "", ""
+    pad_z, tiles, park, pairs = 0.002, "", "", ""
     if gel is not None and gel.yields:
         pad_mass, k = gel.mount_mass_kg, gel.mount_stiffness_n_per_mm * 1000.0
         pad_z = gel.thickness_mm * MM + 0.002  # the backing, behind the layer
-        tiles, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, task.gel_geoms,
-                               task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim)
+        tiles, park, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, pool,
+                                     task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim)
     damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
     kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
     hx, hy = (v * MM for v in pad_half_mm)
@@ -87,7 +89,7 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
   <worldbody>
     <geom name="table" type="plane" size="0.1 0.1 0.01" pos="0 0 0" friction="{task.table_friction} 0.005 0.0001"
           {task.table_contact_xml} contype="1" conaffinity="1"/>
-    {task.bodies_xml()}
+    {task.bodies_xml()}{park}
     <body name="carriage" pos="0 0 0" gravcomp="1">
       <joint name="stage_x" type="slide" axis="1 0 0"/>
       <joint name="stage_y" type="slide" axis="0 1 0"/>
@@ -160,13 +162,18 @@ class SimWorld:
         """
         self.task = task
         self.config = config or PhysicsConfig()
-        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
         self.bed: TileBed | None = None
         pad_gel = gel  # the gel whose relaxation acts on the pad's spring
         if gel is not None and gel.yields:  # one contact per tile: its force is the foundation's, K x area x depth
+            probe = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))  # its geoms' sizes
+            radii_mm = [float(probe.geom_rbound[probe.geom(name).id]) / MM for name in task.gel_geoms]
+            pool = pool_size(pad_half_mm, task.gel_tile_pitch_mm, radii_mm)
+            self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel, pool))
             self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
-            self.bed = TileBed(self.model, gel, pad_half_mm, task.gel_tile_pitch_mm, task.object_body)
+            self.bed = TileBed(self.model, gel, pad_half_mm, task.gel_tile_pitch_mm, task.object_body, task.gel_geoms)
             pad_gel = None  # the tiles relax; the pad's spring is the stiff mount
+        else:
+            self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         jnt = self.model.joint
@@ -257,6 +264,8 @@ class SimWorld:
             self.data.qpos[self._gel_qadr] = 0.0
             self.data.qvel[self._gel_vadr] = 0.0
             mujoco.mj_forward(self.model, self.data)
+            if self.bed is not None:
+                self.bed.follow(self.model, self.data, self._bed_field_mm)
 
     def move(self, target_mm, stop: threading.Event | None = None, *, until: Callable[[], bool] | None = None,
              check_mm: float = math.inf, jog_feed_mm_min: float | None = None) -> bool:
@@ -339,11 +348,13 @@ class SimWorld:
             alpha = 1.0 - math.exp(-n_steps * self.config.timestep_s / self._relax_s)
             self._set_dashpot(self._dashpot_m + (q - self._dashpot_m) * alpha)
         if self.bed is not None:
-            d, here = self.data, self.carriage_mm()
-            self.bed.update(self.model, d, lambda grid, lower: self.task.bed_field_mm(
-                d.qpos, here - np.array([0.0, 0.0, lower]), grid), n_steps * self.config.timestep_s)
+            self.bed.update(self.model, self.data, self._bed_field_mm, n_steps * self.config.timestep_s)
         if self._history is not None:
             self._history.append((float(self.data.time), self.data.qpos.copy(), self.carriage_mm()))
+
+    def _bed_field_mm(self, grid: PixelGrid, lower_mm: float) -> np.ndarray:
+        """The object's penetration of the yielding gel's undeformed surface lowered by ``lower_mm``."""
+        return self.task.bed_field_mm(self.data.qpos, self.carriage_mm() - np.array([0.0, 0.0, lower_mm]), grid)
 
     def save_state(self) -> tuple:
         """Everything the world's future depends on: MuJoCo's integration state (time, qpos,
@@ -353,7 +364,7 @@ class SimWorld:
             mj = np.empty(mujoco.mj_stateSize(self.model, spec))
             mujoco.mj_getState(self.model, self.data, mj, spec)
             history = None if self._history is None else [(t, q.copy(), c.copy()) for t, q, c in self._history]
-            bed = None if self.bed is None else self.bed.save_state()
+            bed = None if self.bed is None else self.bed.save_state(self.model)
             return mj, self._dashpot_m, history, bed
 
     def load_state(self, state: tuple) -> None:

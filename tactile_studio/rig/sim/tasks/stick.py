@@ -178,10 +178,13 @@ class StickTask(SimTask):
         out -= self.bump_height_mm
         r = self.bump_radius_mm
         centres = self.bump_centres_mm()
-        # Every bump at once: away from a bump its sphere's height is -r, below the flat top
-        # (-bump_height_mm), so the maximum there is the top's.
-        d2 = (u[None] - centres[:, 0, None, None]) ** 2 + (v[None] - centres[:, 1, None, None]) ** 2
-        return np.maximum(out, (np.sqrt(np.maximum(r * r - d2, 0.0)) - r).max(axis=0))
+        # Only the nearest bump can rise above the flat top (they are 0.6 mm across, 4.8 mm
+        # apart): the centre one within half the ring's radius, else the ring's nearest in angle.
+        step = 2.0 * np.pi / self.bump_count
+        nearest = 1 + np.rint(np.arctan2(v, u) / step).astype(int) % self.bump_count
+        nearest[rho < self.bump_ring_mm / 2] = 0
+        d2 = (u - centres[nearest, 0]) ** 2 + (v - centres[nearest, 1]) ** 2
+        return np.maximum(out, np.sqrt(np.maximum(r * r - d2, 0.0)) - r)
 
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
         out = np.zeros(grid.shape, np.float32)
