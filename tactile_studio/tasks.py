@@ -61,7 +61,8 @@ class TaskSpec:
         paper: the paper's Table 1 for this task: ``{"mpc": ..., "centroid": ...}`` (mm or success).
         centroid: the baseline's tuning per simulator level (``bench``, ``ideal``).
         goal_repositions: per level, how many lift-reposition-press cycles a benchmark goal may
-            take (the stick on the bench: a deflection in a new direction needs a lift).
+            take (the stick on the bench and the yielding levels: a deflection in a new direction
+            needs a lift).
         action_z_mm: the +- bound of one action in z, mm, in data collection and in every run:
             the paper's 6 mm where the task needs a lift (the stick, whose deflection in a new
             direction takes one; the die, pressed again on another part of a face); the ball's
@@ -110,7 +111,7 @@ TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (
         name="stick", label="analog stick: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 5.31, "centroid": 8.86},
         centroid={"ideal": CentroidTuning(-1, 0.5, -0.5), "bench": CentroidTuning(-1, 0.5, -0.25)},
-        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1)},
+        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1), "yielding": (0, 1)},
         action_z_mm=6.0, ceiling_mm=2.0),
     TaskSpec(
         name="die", label="die: success", episode_actions=18, context=3, sequence=18, horizon=18,
