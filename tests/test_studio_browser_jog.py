@@ -2,11 +2,9 @@
 run into the force limit and the travel box's edge, lower until contact.
 
 One studio (simulated ball rig) and one page serve the module; the tests run in file order.
-The 3D view is hidden while a test holds a button, and the live view runs at 10 fps:
-headless Chromium draws WebGL in software (SwiftShader), and on a busy 2-core machine that
-starved the page's timers (a 66 ms ``setInterval`` fired once in 3 s), and with them viser's
-"still held" messages, so the server's deadman stopped the jogs. A user's browser draws on a
-GPU; here the test would only measure the CI machine.
+The 3D view is hidden and the live view runs at 10 fps: headless Chromium draws WebGL in
+software (SwiftShader), which on a shared 2-core machine makes every interaction slow. Holds
+on such a busy page, with the 3D view on and the CPU loaded, are test_studio_browser_jog_busy.py's.
 """
 
 from __future__ import annotations
@@ -43,14 +41,15 @@ def studio(tmp_path_factory):
     s.state.notify = recording  # the motion worker's notices, with when they came
     s.notes = notes
     releases: list[tuple[float, float]] = []  # (when the server got a release, stage x then)
-    presses = s.panels["jog"].presses
-    release = presses.release
+    wire = s.panels["jog"].wire  # the page's presses come by the jog wire (studio/jogwire.py)
+    message = wire.message
 
-    def recording_release(key):
-        releases.append((time.monotonic(), float(s.state.rig.stage.position_mm[0])))
-        release(key)
+    def recording_message(token, event, *args, **kwargs):
+        if event == "up":
+            releases.append((time.monotonic(), float(s.state.rig.stage.position_mm[0])))
+        return message(token, event, *args, **kwargs)
 
-    presses.release = recording_release
+    wire.message = recording_message
     s.releases = releases
     yield s
     s.close()

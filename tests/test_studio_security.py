@@ -9,8 +9,10 @@ moves. The in-browser check (a page at another origin in Chromium) is in test_st
 from __future__ import annotations
 
 import contextlib
+import html
 import http.client
 import logging
+import re
 import time
 
 import msgspec
@@ -49,11 +51,7 @@ class ScriptedClient:
         """The uuid of the button labelled ``label``, from the messages the server sends."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            raw = self.ws.recv(timeout=timeout_s)
-            size = int.from_bytes(raw[8:16], "little")  # [raw size][compressed size][zstd msgpack][buffers]
-            batch = msgspec.msgpack.decode(self._zstd.decompress(raw[16:16 + size],
-                                                                 max_output_size=int.from_bytes(raw[:8], "little")))
-            for m in batch["messages"]:
+            for m in self._batch(timeout_s):
                 if m.get("type") == "GuiButtonMessage" and m["props"]["label"] == label:
                     return m["uuid"]
         raise AssertionError(f"no {label!r} button arrived")
@@ -67,6 +65,23 @@ class ScriptedClient:
     def click(self, uuid: str) -> None:
         self.send(_messages.GuiUpdateMessage(uuid=uuid, updates={"value": True}))
 
+    def jog_wire_token(self, timeout_s: float = 15.0) -> str:
+        """This tab's jog-wire token, from the page script the server gives it (after :meth:`hello`)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for m in self._batch(timeout_s):
+                found = re.search(r'const token = "([^"]+)"', html.unescape(str(m.get("props", {}).get("content"))))
+                if m.get("type") == "GuiHtmlMessage" and found:
+                    return found.group(1)
+        raise AssertionError("no jog wire script arrived")
+
+    def _batch(self, timeout_s: float) -> list:
+        """The next message batch the server sends: [raw size][compressed size][zstd msgpack][buffers]."""
+        raw = self.ws.recv(timeout=timeout_s)
+        size = int.from_bytes(raw[8:16], "little")
+        return msgspec.msgpack.decode(self._zstd.decompress(
+            raw[16:16 + size], max_output_size=int.from_bytes(raw[:8], "little")))["messages"]
+
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
@@ -79,10 +94,10 @@ def x_mm(studio) -> float:
     return float(studio.state.rig.stage.position_mm[0])
 
 
-def http_status(port: int, origin: str | None) -> int:
+def http_status(port: int, origin: str | None, path: str = "/") -> int:
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
     try:
-        conn.request("GET", "/", headers={"Origin": origin} if origin else {})
+        conn.request("GET", path, headers={"Origin": origin} if origin else {})
         return conn.getresponse().status
     finally:
         conn.close()
@@ -138,6 +153,27 @@ def test_scripted_client_from_the_studios_origin_can_jog(studio):
         client.click(plus_x)
         wait_until(lambda: x_mm(studio) > x0 + 0.9, what="the scripted +X click to move the stage")
         wait_until(studio.state.motion_idle, what="the move to finish")
+    finally:
+        client.close()
+
+
+def test_the_jog_wire_needs_the_studios_origin_and_the_tabs_own_token(studio):
+    own = f"http://127.0.0.1:{studio.port}"
+    client = ScriptedClient(studio.port, own)
+    try:
+        client.hello()
+        token = client.jog_wire_token()
+        tap = [f"/tactile-jog?t={token}&e={e}&b=%2BX{extra}" for e, extra in
+               (("down", ""), ("up", "&ms=120"), ("click", ""))]
+        x0 = x_mm(studio)
+        assert [http_status(studio.port, EVIL, path) for path in tap] == [403, 403, 403]  # a foreign page
+        assert http_status(studio.port, own, tap[0].replace(token, "guessed")) == 403  # a page without the token
+        time.sleep(0.5)
+        assert studio.state.motion_idle() and x_mm(studio) == pytest.approx(x0, abs=1e-6)
+        assert http_status(studio.port, own, f"/tactile-jog?t={token}&e=hello") == 204
+        assert [http_status(studio.port, own, path) for path in tap] == [204, 204, 204]  # the tab itself: a tap
+        wait_until(lambda: x_mm(studio) > x0 + 0.9, what="the wire's +X tap to step the stage")
+        wait_until(studio.state.motion_idle, what="the step to finish")
     finally:
         client.close()
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from tactile_studio.errors import ConfigError, TactileStudioError
 from tactile_studio.rig import Rig, open_rig
+from tactile_studio.studio.jogwire import WIRE_PATH
 from tactile_studio.studio.origin import (
     OriginPolicy,
     check_allowed_origin,
@@ -219,12 +220,25 @@ class Studio:
         with tabs.add_tab("Review", "movie"):
             review = ReviewPanel(gui, state, runner)
         self.panels = {"live": live, "jog": jog, "goals": goals, "jobs": jobs, "review": review, "stage3d": stage}
+        # The jog wire: each tab's worker reports its jog presses here (see jogwire.py), and the 3D
+        # view slows down for the slowest tab's frame rate.
+        self.origin_hook.routes[WIRE_PATH] = jog.wire.handle_query
+        stage.page_fps = jog.wire.slowest_fps
+
         # Every tab sees how many tabs are connected (they drive one machine and share its settings).
         def count_clients(_client) -> None:
             if not self._stop.is_set():  # the server stopping disconnects everyone: nobody left to tell
                 jog.show_clients(len(server.get_clients()))  # a leaving client is already out of the list
 
-        server.on_client_connect(count_clients)
+        def connected(client) -> None:
+            jog.connect(client)
+            count_clients(client)
+
+        async def jog_gone(client) -> None:  # on the event loop, at once: a closed tab's jog stops now
+            jog.disconnect(client.client_id)
+
+        server.on_client_connect(connected)
+        server.on_client_disconnect(jog_gone)
         server.on_client_disconnect(count_clients)
 
     def _notify_all(self, title: str, body: str, level: str) -> None:

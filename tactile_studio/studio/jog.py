@@ -5,21 +5,26 @@ A jog button works as in cncjs or UGS: a tap (shorter than ``HOLD_START_S``) is 
 of the chosen size; a hold is one continuous jog toward the travel box's edge at the
 chosen feed, from the press to the release (GRBL: one ``$J=`` line, then jog cancel).
 
-How press and release reach the server. viser's button sends a "hold" message when it is
+How press and release reach the server. Where the page's scripts run, by the jog wire
+(:mod:`~tactile_studio.studio.jogwire`): a Web Worker, whose timer does not starve on a busy
+page, reports the press, "still held" every 0.1 s and the release, each with how long the
+button has been down on the page's clock (:class:`~tactile_studio.studio.jogwire.JogWire`).
+Otherwise by viser's own messages: viser's button sends a "hold" message when it is
 pressed and then ``HOLD_HZ`` times a second while it stays down, and a click when it is
 released. The callbacks here are coroutines, so viser runs them on its event loop in the
 order the messages came (plain callbacks go to a thread pool, where a late hold message
 could overtake the click that ended it). Hold messages are *counted*: the browser sends
 them at a steady rate, so their number says how long the button was down even when they
 arrive bunched on a loaded machine (a browser too busy to keep its rate still makes a hold
-with fewer, spread over the hold time). Each hold message keeps the running jog alive; the
-motion worker stops it when they stop for ``JOG_DEADMAN_S`` (a deadman), so a lost
-release can never leave the stage running. When they come back (a stall, not a release)
-the jog goes on, and its release makes no step (see :class:`PressTracker`).
+with fewer, spread over the hold time). On either path each "still held" keeps the running
+jog alive; the motion worker stops it when they stop for ``JOG_DEADMAN_S`` (a deadman), so a
+lost release can never leave the stage running, and a tab that closes stops its jog at once.
+When they come back (a stall, not a release) the jog goes on, and its release makes no step
+(see :class:`PressTracker`).
 
-Keys: a small script in the page (``KEYBOARD_JS``, the only script the studio adds) turns
-arrow and PgUp/PgDn keys into presses of these same buttons, so every key takes the path
-above and all the logic stays here.
+Keys: a small script in the page (``KEYBOARD_JS``; the jog wire's is the only other script the
+studio adds) turns arrow and PgUp/PgDn keys into presses of these same buttons, so every key
+takes the paths above and all the logic stays on the server.
 
 Every button only posts work to the state's motion worker (STOP excepted: it acts at once).
 Machine coordinates: +z moves the sensor up, away from the object.
@@ -38,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tactile_studio.rig.guard_config import DEFAULT_MAX_FORCE_N
+from tactile_studio.studio.jogwire import JogWire
 from tactile_studio.studio.machine import MachineState, badge_html
 from tactile_studio.studio.motion import JOG_DEADMAN_S, Jog
 from tactile_studio.studio.state import Sample, StudioState
@@ -145,6 +151,14 @@ class PressTracker:
                 press.held = True
                 press.jog = self._start_jog(key)
 
+    def drop(self, client_id) -> None:
+        """The browser's connection closed: its jogs stop now (their releases will never come)."""
+        with self._lock:
+            gone = [self._presses.pop(k) for k in [k for k in self._presses if k[0] == client_id]]
+        for press in gone:
+            if press.jog is not None:
+                press.jog.release()
+
     def release(self, key: tuple) -> None:
         """The click that ends a press (or a plain click, e.g. from the keyboard's Enter)."""
         with self._lock:
@@ -242,7 +256,8 @@ class JogPanel:
 
     def __init__(self, state: StudioState):
         self.state = state
-        self.presses = PressTracker(self._start_jog, self._step)
+        self.presses = PressTracker(self._start_jog, self._step)  # viser's hold and click messages
+        self.wire = JogWire(self._start_jog, self._step, hold_start_s=HOLD_START_S, status_id=KEYS_STATUS_ID)
         self._readout_text = ""
         self._last_readout_s = 0.0
         self.machine = MachineState("Idle")
@@ -310,13 +325,24 @@ class JogPanel:
     # -- GUI callbacks: record and post, never block (they run on viser's event loop) ----------
     def _hold_callback(self, label: str):
         async def on_hold(event) -> None:
-            self.presses.hold((event.client_id, label), time.monotonic())
+            if not self.wire.carries(event.client_id):  # else this tab's presses come by the wire
+                self.presses.hold((event.client_id, label), time.monotonic())
         return on_hold
 
     def _release_callback(self, label: str):
         async def on_release(event) -> None:
-            self.presses.release((event.client_id, label))
+            if not self.wire.carries(event.client_id):
+                self.presses.release((event.client_id, label))
         return on_release
+
+    def connect(self, client) -> None:
+        """A new browser tab (a viser ClientHandle): give it the jog wire's page script and token."""
+        client.gui.add_html(self.wire.page_html(client.client_id))
+
+    def disconnect(self, client_id: int) -> None:
+        """A tab's connection closed: its jogs stop now."""
+        self.wire.client_gone(client_id)
+        self.presses.drop(client_id)
 
     def _direction(self, key: tuple) -> tuple[int, int]:
         label = key[-1]

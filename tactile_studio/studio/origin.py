@@ -29,6 +29,10 @@ wrapper is not called and :meth:`ServeHook.verify` raises at start-up; and
 :func:`verify_refuses_foreign_origins` sends a request with a foreign Origin to the running
 server and refuses to go on unless it gets 403, whatever the reason.
 
+The same wrapper serves the studio's own HTTP routes (``ServeHook.routes``, path -> handler of the
+query string; the jog wire's, :mod:`~tactile_studio.studio.jogwire`), behind the Origin check and
+ahead of viser's static files.
+
 Share links: viser's Share button asks share.viser.studio for a public tunnel to this port.
 The button is hidden (``configure_theme(show_share_button=False)`` in the app) and
 :func:`refuse_share_links` makes the server refuse the request a client sends anyway.
@@ -42,7 +46,7 @@ import http.client
 import ipaddress
 import logging
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
@@ -159,6 +163,9 @@ class ServeHook:
 
     calls: int = 0
     refused: int = 0
+    # the studio's own GET routes: path -> handler(query string) -> (HTTP status, text); filled in
+    # after the server started (the wrapper looks them up for each request)
+    routes: dict[str, Callable[[str], tuple[int, str]]] = field(default_factory=dict)
     _logged: set = field(default_factory=set)
 
     def verify(self) -> None:
@@ -212,6 +219,17 @@ def _checked(policy: OriginPolicy, inner, hook: ServeHook):
             else:
                 log.debug("refused %s %s: %s", origin, request.path, why)
             return connection.respond(http.HTTPStatus.FORBIDDEN, f"tactile-studio: {why}\n")
+        path, _, query = request.path.partition("?")
+        route = hook.routes.get(path)
+        if route is not None:
+            try:
+                status, text = route(query)
+            except Exception:  # a route's fault must not take the server's request handling down
+                log.exception("the studio's route %s failed", path)
+                status, text = http.HTTPStatus.INTERNAL_SERVER_ERROR, "tactile-studio: internal error\n"
+            response = connection.respond(status, text)
+            response.headers["Cache-Control"] = "no-store"
+            return response
         return None if inner is None else inner(connection, request)
 
     return process_request

@@ -6,13 +6,22 @@ The scene is in centimetres (``SCALE`` per mm) so that viser's default camera an
 suit a bench-top machine. Machine coordinates are the simulator's: table at z = 0, +z up,
 the stage position is the centre of the undeformed gel surface.
 
+A browser without a GPU draws the scene in software, and every scene update makes it redraw
+for a while (viser draws on demand: 250 ms of frames after each change), which held the live
+image at 1-11 fps on such a machine and starved the page's timers. So the scene throttles
+itself (:class:`SceneThrottle`): while the machine (or the object) moves it follows at most
+``MOVING_SCENE_HZ`` times a second, and less often while the slowest tab reports a frame rate
+under ``SLOW_PAGE_FPS`` (the jog wire's report, :mod:`~tactile_studio.studio.jogwire`); once
+everything is still it shows the true final pose at once.
+
 "Pause 3D view" (:meth:`Stage3D.add_pause_switch`) hides the scene and stops sending it
-updates: a browser without a GPU draws the scene in software, and every scene update makes
-it redraw for a while, which held the live image at 1-11 fps on such a machine. Paused, the
-live image gets the browser to itself; resumed, the scene catches up at once.
+updates: the live image gets the browser to itself; resumed, the scene catches up at once.
 """
 
 from __future__ import annotations
+
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -27,6 +36,46 @@ POST_X_MM = 75.0
 SENSOR_BODY_MM = (36.0, 28.0, 30.0)  # the sensor housing above the gel, x y z
 GEL_MM = (32.0, 24.0)  # the gel pad (the camera's field of view)
 MIN_MOVE_MM = 0.005  # the scene is updated only when something moved at least this much
+MOVING_SCENE_HZ = 5.0  # while things move the scene follows at most this often (each change costs 250 ms of frames)
+SLOW_PAGE_FPS = 20.0  # a tab drawing fewer frames a second is busy: the scene backs off further...
+MAX_SCENE_PERIOD_S = 4.0  # ...to at most one update this often while moving
+RELAX_AFTER_S = 5.0  # the back-off halves after this long without a slow report
+
+
+class SceneThrottle:
+    """When a moving scene may be sent again: every ``period_s``, which grows while a page is slow.
+
+    The period is ``1 / MOVING_SCENE_HZ`` while the pages keep up; a report under
+    ``SLOW_PAGE_FPS`` raises it at once to ``base * SLOW_PAGE_FPS / fps`` (a page at 2 fps: 2 s,
+    capped at ``MAX_SCENE_PERIOD_S``), and it halves back after each ``RELAX_AFTER_S`` without a
+    slow report, so a page that recovers because the scene backed off does not set it racing again.
+    Stage3D reports only while things move, so the back-off carries over from one jog to the next.
+    """
+
+    def __init__(self, *, base_period_s: float = 1.0 / MOVING_SCENE_HZ, slow_fps: float = SLOW_PAGE_FPS,
+                 max_period_s: float = MAX_SCENE_PERIOD_S, relax_after_s: float = RELAX_AFTER_S):
+        self.base_period_s, self.slow_fps = base_period_s, slow_fps
+        self.max_period_s, self.relax_after_s = max_period_s, relax_after_s
+        self.period_s = base_period_s
+        self._calm_since_s = -np.inf  # since when no slow report came (or the period last relaxed)
+        self._sent_s = -np.inf
+
+    def observe(self, fps: float | None, now_s: float) -> None:
+        """The slowest page's frame rate now (None: no page reports one)."""
+        if fps is not None and fps < self.slow_fps:
+            wanted = self.base_period_s * self.slow_fps / max(fps, 0.5)
+            self.period_s = min(self.max_period_s, max(self.period_s, wanted))
+            self._calm_since_s = now_s
+        elif self.period_s > self.base_period_s and now_s - self._calm_since_s >= self.relax_after_s:
+            self.period_s = max(self.base_period_s, self.period_s / 2)
+            self._calm_since_s = now_s
+
+    def due(self, now_s: float) -> bool:
+        """A moving scene may be sent now."""
+        return now_s - self._sent_s >= self.period_s
+
+    def sent(self, now_s: float) -> None:
+        self._sent_s = now_s
 
 
 def box_edges(limits: Limits) -> np.ndarray:
@@ -101,8 +150,12 @@ class Stage3D:
         if initial_camera is not None:
             initial_camera.position = (13.0, -17.0, 10.0)
             initial_camera.look_at = (0.0, 0.0, 3.0)
-        self._shown_mm: np.ndarray | None = None
-        self._object_shown: np.ndarray | None = None
+        self._shown_mm: np.ndarray | None = None  # what the scene shows
+        self._object_shown: np.ndarray | None = None  # (7,) position mm, quaternion w x y z
+        self._last_mm: np.ndarray | None = None  # the previous sample's
+        self._last_object: np.ndarray | None = None
+        self.throttle = SceneThrottle()
+        self.page_fps: Callable[[], float | None] = lambda: None  # the slowest tab's frame rate (the app sets it)
 
     def _add_object(self, task: str | None) -> None:
         s = self.scene
@@ -171,18 +224,38 @@ class Stage3D:
     def update(self, sample: Sample) -> None:
         if self.paused:
             return
-        pos = sample.position_mm
-        if pos is not None and (self._shown_mm is None or np.abs(pos - self._shown_mm).max() > MIN_MOVE_MM):
-            self._shown_mm = np.array(pos, dtype=float)
-            x, y, z = self._shown_mm
+        now = time.monotonic()
+        pos = None if sample.position_mm is None else np.array(sample.position_mm, dtype=float)
+        pose = None
+        if sample.object_pos_mm is not None:
+            pose = np.concatenate([sample.object_pos_mm, sample.object_quat])
+        # Moving: the stage says so, or something changed since the previous sample (the object's
+        # pose comes with every few samples only: compared with the last one that had it).
+        moving = sample.stage_state == "moving" or _differs(pos, self._last_mm, 1e-6) or _differs(
+            pose, self._last_object, 1e-6)
+        if moving:  # what a page draws while the scene is still says nothing of what a moving one costs
+            self.throttle.observe(self.page_fps(), now)
+        self._last_mm = pos if pos is not None else self._last_mm
+        self._last_object = pose if pose is not None else self._last_object
+        stage_changed = _differs(pos, self._shown_mm, MIN_MOVE_MM)
+        object_changed = _differs(pose, self._object_shown, 1e-3)
+        if not (stage_changed or object_changed) or (moving and not self.throttle.due(now)):
+            return
+        self.throttle.sent(now)
+        if stage_changed:
+            self._shown_mm = pos
+            x, y, z = pos
             self.gantry.position = _mm((0, y, 0))
             self.xcar.position = _mm((x, 0, 0))
             self.zcar.position = _mm((0, 0, z))
             if not self._dragging:
                 self.gizmo.position = _mm(pos)
-        if sample.object_pos_mm is not None:
-            pose = np.concatenate([sample.object_pos_mm, sample.object_quat])
-            if self._object_shown is None or np.abs(pose - self._object_shown).max() > 1e-3:
-                self._object_shown = pose
-                self.object.position = _mm(sample.object_pos_mm)
-                self.object.wxyz = tuple(float(q) for q in sample.object_quat)
+        if object_changed:
+            self._object_shown = pose
+            self.object.position = _mm(sample.object_pos_mm)
+            self.object.wxyz = tuple(float(q) for q in sample.object_quat)
+
+
+def _differs(now, shown, tolerance: float) -> bool:
+    """``now`` (None: not in this sample) is new, or moved more than ``tolerance`` from ``shown``."""
+    return now is not None and (shown is None or float(np.abs(now - shown).max()) > tolerance)
