@@ -28,12 +28,17 @@ LOAD_PROCESSES = 2  # busy processes: one per core of the 2-core machine this wa
 FEED_MM_MIN = 300.0  # 5 mm/s
 HOLD_S = 3.0
 START_MM = (-12.0, 0.0, 8.5)  # 26 mm of travel ahead in +x: the hold never reaches the edge
-# The jog runs from the press + HOLD_START_S to the moment the page handles the release. A page
-# busy drawing a frame in software handles the release when that frame ends (measured: 0.2-0.7 s
-# late), so the distance may exceed feed x (hold - 0.4 s) by up to STOP_WITHIN_S of travel.
-DISTANCE_TOLERANCE = 0.25  # of the expected distance, either way
-STOP_WITHIN_S = 1.0  # from the release (the mouse button let go) to the stage standing still
-CLOSE_STOP_WITHIN_S = 0.5  # from the page closed mid-hold (its connection gone) to the stage standing still
+# While held, the stage travels feed x (hold - HOLD_START_S): a press becomes a hold after 0.4 s.
+DISTANCE_TOLERANCE = 0.15  # of that distance, either way (measured: 1.7 % short, the jog's start)
+# A page busy drawing a frame in software handles the release when that frame ends (measured
+# 0.1-0.6 s late on this 2-core machine); the studio stops the stage as soon as it hears of it.
+STOP_WITHIN_S = 1.0  # from letting the mouse button go to the stage standing still
+SERVER_STOP_WITHIN_S = 0.5  # from the release reaching the studio to the stage standing still
+# A page closed mid-hold: its worker's messages stop when chromium tears it down (a busy page's
+# teardown takes 0.6 s), and the studio stops the stage at its websocket's close or at the deadman,
+# 0.5 s after the page's last message, whichever comes first.
+SILENT_STOP_WITHIN_S = 0.55  # from the page's last message reaching the studio: the deadman, and 50 ms to halt
+CLOSE_STOP_WITHIN_S = 1.0  # from chromium saying the page is closed
 
 
 @pytest.fixture(scope="module")
@@ -130,37 +135,66 @@ def press(page, label: str):
 
 def test_a_hold_on_a_busy_page_jogs_at_the_feed_and_stops_soon_after_the_release(studio, page):
     x0 = start_at(studio, START_MM)
-    with cpu_load(), StageTrace(studio) as trace:
-        t_down = press(page, "+X")
-        time.sleep(HOLD_S - (time.monotonic() - t_down))
-        t_up = time.monotonic()
-        page.mouse.up()
-        wait_until(studio.state.motion_idle, 30, "the jog to end")
-        time.sleep(0.3)
-    moved = trace.samples[-1][1] - x0
-    speed = FEED_MM_MIN / 60.0
-    expected = speed * (t_up - t_down - HOLD_START_S)
-    stop_s = trace.stopped_at() - t_up
+    releases = []  # when the release reached the studio
+    wire = studio.panels["jog"].wire
+    message = wire.message
+
+    def recording(token, event, *args, **kwargs):
+        if event == "up":
+            releases.append(time.monotonic())
+        return message(token, event, *args, **kwargs)
+
+    wire.message = recording
+    try:
+        with cpu_load(), StageTrace(studio) as trace:
+            t_down = press(page, "+X")
+            time.sleep(HOLD_S - (time.monotonic() - t_down))
+            t_up = time.monotonic()
+            page.mouse.up()
+            wait_until(studio.state.motion_idle, 30, "the jog to end")
+            time.sleep(0.3)
+    finally:
+        wire.message = message
+    held_mm = trace.x_at(t_up) - x0
+    expected = FEED_MM_MIN / 60.0 * (t_up - t_down - HOLD_START_S)
+    stop_s, server_stop_s = trace.stopped_at() - t_up, trace.stopped_at() - releases[-1]
     print(f"{HOLD_S:g} s hold of +X at {FEED_MM_MIN:g} mm/min, 3D view on, {LOAD_PROCESSES} busy processes: "
-          f"moved {moved:.2f} mm, expected {expected:.2f} mm (5 mm/s after the {HOLD_START_S:g} s that make a "
-          f"hold); {trace.samples[-1][1] - trace.x_at(t_up):.2f} mm and {stop_s:.2f} s after the release")
-    assert abs(moved - expected) <= DISTANCE_TOLERANCE * expected, (moved, expected)
-    assert stop_s < STOP_WITHIN_S
+          f"{held_mm:.2f} mm while held, expected {expected:.2f} mm (5 mm/s after the {HOLD_START_S:g} s that make "
+          f"a hold); after the mouse let go, the release reached the studio in {releases[-1] - t_up:.2f} s and the "
+          f"stage stood still in {stop_s:.2f} s ({trace.samples[-1][1] - trace.x_at(t_up):.2f} mm on)")
+    assert abs(held_mm - expected) <= DISTANCE_TOLERANCE * expected, (held_mm, expected)
+    assert stop_s < STOP_WITHIN_S and server_stop_s < SERVER_STOP_WITHIN_S
 
 
 def test_closing_a_busy_page_mid_hold_stops_the_jog_at_once(studio, context, page):
     x0 = start_at(studio, START_MM)
     other = open_page(studio, context)
-    with cpu_load(), StageTrace(studio) as trace:
-        press(other, "+X")
-        wait_until(lambda: studio.state.rig.stage.position_mm[0] > x0 + 2.0, 15, "the hold to jog 2 mm")
-        t_close = time.monotonic()
-        other.close()  # returns once the page is gone: a busy page takes chromium a while to tear down
-        t_closed = time.monotonic()
-        wait_until(studio.state.motion_idle, 30, "the jog to end")
-        time.sleep(0.3)
+    heard = []  # (when, token) of every message from a page's worker
+    wire = studio.panels["jog"].wire
+    message = wire.message
+
+    def recording(token, event, *args, **kwargs):
+        heard.append((time.monotonic(), token, event))
+        return message(token, event, *args, **kwargs)
+
+    wire.message = recording
+    try:
+        with cpu_load(), StageTrace(studio) as trace:
+            press(other, "+X")
+            wait_until(lambda: studio.state.rig.stage.position_mm[0] > x0 + 2.0, 15, "the hold to jog 2 mm")
+            t_close = time.monotonic()
+            other.close()  # returns once the page is gone: a busy page takes chromium a while to tear down
+            t_closed = time.monotonic()
+            wait_until(studio.state.motion_idle, 30, "the jog to end")
+            time.sleep(0.3)
+    finally:
+        wire.message = message
+    token = next(t for _, t, e in heard if e == "down")  # the closed page's
+    last_heard = max(t for t, tok, _ in heard if tok == token)
     stop_s = trace.stopped_at() - t_closed
     print(f"page closed mid-hold ({LOAD_PROCESSES} busy processes): chromium took {t_closed - t_close:.2f} s to "
-          f"close it; the stage stood still {stop_s:.2f} s after that, {trace.samples[-1][1] - trace.x_at(t_close):.2f} "
-          "mm after the close began")
+          f"close it; the stage stood still {stop_s:.2f} s after that, {trace.stopped_at() - last_heard:.2f} s after "
+          f"the page's last message reached the studio, {trace.samples[-1][1] - trace.x_at(t_close):.2f} mm after "
+          "the close began")
+    assert trace.stopped_at() - last_heard < SILENT_STOP_WITHIN_S
     assert stop_s < CLOSE_STOP_WITHIN_S
