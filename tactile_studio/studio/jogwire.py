@@ -20,8 +20,9 @@ events on the same buttons (:data:`~tactile_studio.studio.jog.KEYBOARD_JS`).
 
 The server (:class:`JogWire`) keeps the 0.5 s deadman (``JOG_DEADMAN_S``): the worker's timer
 does not starve with the page, so a hold on a busy page keeps its jog alive, and a page or
-connection that goes silent still stops it within 0.5 s. A tab that closes stops its jog at once
-(its websocket closes: :meth:`JogWire.client_gone`). A tab whose script runs says so first
+connection that goes silent still stops it within 0.5 s. A tab that closes or navigates away
+stops its jog at once (its pagehide sends ``gone`` where the browser runs it, and its websocket
+closes: :meth:`JogWire.client_gone`). A tab whose script runs says so first
 (``hello``); from then on the server ignores that tab's viser hold and click messages on the jog
 buttons, so each press counts once. A tab whose script never runs (blocked, or no Worker) jogs
 through viser's messages as before (:class:`~tactile_studio.studio.jog.PressTracker`).
