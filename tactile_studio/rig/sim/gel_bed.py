@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -126,18 +127,11 @@ def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, po
 
 
 def _max_filter(a: np.ndarray, k: int) -> np.ndarray:
-    """(H, W) the largest value within ``k`` samples of each sample in x and in y (a square)."""
-    out = a.copy()
-    for axis in (0, 1):
-        src = out.copy()
-        n = src.shape[axis]
-        for shift in range(1, min(k, n - 1) + 1):
-            lo = [slice(None)] * 2
-            hi = [slice(None)] * 2
-            lo[axis], hi[axis] = slice(0, n - shift), slice(shift, n)
-            np.maximum(out[tuple(lo)], src[tuple(hi)], out=out[tuple(lo)])
-            np.maximum(out[tuple(hi)], src[tuple(lo)], out=out[tuple(hi)])
-    return out
+    """(H, W) the largest value within ``k`` samples of each sample in x and in y (a square;
+    samples beyond the edges do not count)."""
+    kernel = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
+    return cv2.dilate(np.ascontiguousarray(a, dtype=np.float32), kernel, borderType=cv2.BORDER_CONSTANT,
+                      borderValue=-np.inf)
 
 
 def _depths(distances_mm: np.ndarray) -> np.ndarray:
