@@ -17,10 +17,8 @@ page showed per second during the hold. Prints the medians per condition, with t
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -31,24 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.browser_fps import COUNT_JS  # noqa: E402
 from tests.browser import CHROMIUM, VIEWPORT, playwright_api  # noqa: E402
-from tests.support import free_port, wait_until  # noqa: E402
+from tests.support import cpu_load, free_port, wait_until  # noqa: E402
 
 HOLD_START_S = 0.4  # tactile_studio.studio.jog.HOLD_START_S
 X_EDGES_MM = (-12.0, 12.0)  # holds shuttle between these (the travel box is -14..14)
 FRAMES_BETWEEN_JS = """([t0, t1]) => window.__frames.filter(
   (t) => performance.timeOrigin + t >= t0 && performance.timeOrigin + t < t1).length"""
-
-
-@contextlib.contextmanager
-def cpu_load(processes: int):
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes)]
-    try:
-        yield
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait()
 
 
 def x_mm(studio) -> float:

@@ -3,7 +3,10 @@ a workspace with a ball goal and centroid runs toward it."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -60,3 +63,16 @@ def ball_goal_and_runs(root: Path, runs: dict[str, int], *, steps: int = 2) -> N
             time.sleep(0.02)  # distinct modification times: the Review lists runs oldest first
     finally:
         rig.close()
+
+
+@contextlib.contextmanager
+def cpu_load(processes: int):
+    """``processes`` busy Python processes for the duration of the block (a CPU load made on purpose)."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes)]
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait()

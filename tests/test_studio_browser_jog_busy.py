@@ -10,9 +10,6 @@ page closes mid-hold.
 
 from __future__ import annotations
 
-import contextlib
-import subprocess
-import sys
 import threading
 import time
 
@@ -21,7 +18,7 @@ import pytest
 from tactile_studio.studio.app import Studio, StudioConfig
 from tactile_studio.studio.jog import HOLD_START_S
 from tests.browser import chromium_context  # skips this module without a browser
-from tests.support import free_port, wait_until
+from tests.support import cpu_load, free_port, wait_until
 
 WAIT_MS = 120_000  # a page drawing its first scene in software on a loaded machine takes a while
 LOAD_PROCESSES = 2  # busy processes: one per core of the 2-core machine this was written on
@@ -71,19 +68,6 @@ def open_page(studio, context):
 @pytest.fixture(scope="module")
 def page(studio, context):
     return open_page(studio, context)
-
-
-@contextlib.contextmanager
-def cpu_load(processes: int = LOAD_PROCESSES):
-    """``processes`` busy Python processes for the duration of the block."""
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes)]
-    try:
-        yield
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait()
 
 
 class StageTrace:
@@ -146,7 +130,7 @@ def test_a_hold_on_a_busy_page_jogs_at_the_feed_and_stops_soon_after_the_release
 
     wire.message = recording
     try:
-        with cpu_load(), StageTrace(studio) as trace:
+        with cpu_load(LOAD_PROCESSES), StageTrace(studio) as trace:
             t_down = press(page, "+X")
             time.sleep(HOLD_S - (time.monotonic() - t_down))
             t_up = time.monotonic()
@@ -179,7 +163,7 @@ def test_closing_a_busy_page_mid_hold_stops_the_jog_at_once(studio, context, pag
 
     wire.message = recording
     try:
-        with cpu_load(), StageTrace(studio) as trace:
+        with cpu_load(LOAD_PROCESSES), StageTrace(studio) as trace:
             press(other, "+X")
             wait_until(lambda: studio.state.rig.stage.position_mm[0] > x0 + 2.0, 15, "the hold to jog 2 mm")
             t_close = time.monotonic()
