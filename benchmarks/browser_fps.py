@@ -3,8 +3,8 @@
     python benchmarks/browser_fps.py [--seconds 10] [--rig sim:ball] [--gpu]
 
 Starts the studio in this process (a temporary workspace, a free port), opens it in Debian's
-chromium (playwright, from the ``test`` extra) and counts, in the page, how often a new live
-image arrives in the document. Three phases, each ``--seconds`` long: the stage still; the stage
+chromium (playwright, from the ``test`` extra) and counts, in the page, how often the live
+image's canvas draws a new picture. Three phases, each ``--seconds`` long: the stage still; the stage
 moving back and forth (every move redraws the 3D scene); "Pause 3D view" on while it moves.
 Chromium runs with ``--disable-gpu`` (WebGL drawn in software, like a remote desktop without
 a GPU) unless ``--gpu`` is given. Prints one line per phase with the median of 1 s windows.
@@ -26,14 +26,12 @@ from tests.browser import CHROMIUM, VIEWPORT, playwright_api  # noqa: E402
 from tests.support import free_port  # noqa: E402
 
 COUNT_JS = """() => {
-  // the live image is an HTML element whose <img> is replaced with each new frame
-  if (!document.querySelector('img[alt="Sensor (native)"]')) return false;
+  // the live image is a canvas (studio/liveimage.py) that counts the pictures it drew in data-frames
+  const canvas = document.querySelector('canvas[aria-label="Sensor (native)"]');
+  if (!canvas) return false;
   window.__frames = [];
-  let last = null;
-  new MutationObserver(() => {
-    const img = document.querySelector('img[alt="Sensor (native)"]');
-    if (img && img !== last) { last = img; window.__frames.push(performance.now()); }
-  }).observe(document.body, {childList: true, subtree: true});
+  new MutationObserver(() => window.__frames.push(performance.now()))
+    .observe(canvas, {attributes: true, attributeFilter: ["data-frames"]});
   return true;
 }"""
 WINDOWS_JS = """([t0, t1]) => {

@@ -7,7 +7,9 @@ missing (``pip install -e ".[test]"`` and ``apt-get install chromium`` provide t
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -56,8 +58,57 @@ def studio_page(context, url: str, timeout_ms: int, ready_button: str = "STOP"):
     return page
 
 
+def live_picture(page, label: str):
+    """The canvas a :class:`~tactile_studio.studio.liveimage.LiveImage` draws ``label``'s pictures on."""
+    return page.get_by_role("img", name=label, exact=True)
+
+
+def pictures_drawn(picture) -> int:
+    """How many pictures a LiveImage's canvas (:func:`live_picture`) has drawn."""
+    return int(picture.get_attribute("data-frames") or 0)
+
+
+def wait_for_a_new_picture(picture, timeout_ms: float) -> None:
+    """Until the canvas (:func:`live_picture`) draws another picture."""
+    picture.wait_for(timeout=timeout_ms)
+    before = pictures_drawn(picture)
+    picture.page.wait_for_function("([el, n]) => Number(el.dataset.frames || 0) > n",
+                                   arg=[picture.element_handle(), before], timeout=timeout_ms)
+
+
 def upload_goal(page, path: Path) -> None:
     """Upload the image at ``path`` through the Goals tab's "Upload goal image" button."""
     with page.expect_file_chooser() as chooser:
         page.get_by_role("button", name="Upload goal image").click()
     chooser.value.set_files(str(path))
+
+
+def decoded_images_mb(session) -> float:
+    """MB of decoded pictures the renderers keep (their image decode caches, ``cc/image_memory``),
+    from one memory-infra dump; ``session`` is a browser CDP session (``browser.new_browser_cdp_session()``)."""
+    done: dict = {}
+    session.once("Tracing.tracingComplete", done.update)
+    session.send("Tracing.start", {"traceConfig": {"includedCategories": ["disabled-by-default-memory-infra"],
+                                                   "memoryDumpConfig": {"triggers": []}},
+                                   "transferMode": "ReturnAsStream"})
+    session.send("Tracing.requestMemoryDump", {"deterministic": True, "levelOfDetail": "detailed"})
+    session.send("Tracing.end")
+    deadline = time.monotonic() + 60
+    while "stream" not in done and time.monotonic() < deadline:
+        session.send("Browser.getVersion")  # lets playwright deliver the event
+        time.sleep(0.2)
+    if "stream" not in done:
+        raise RuntimeError("chromium sent no memory dump within 60 s")
+    chunks, eof = [], False
+    while not eof:
+        chunk = session.send("IO.read", {"handle": done["stream"], "size": 1 << 20})
+        chunks.append(chunk["data"])
+        eof = chunk.get("eof", False)
+    session.send("IO.close", {"handle": done["stream"]})
+    trace = json.loads("".join(chunks))
+    total = 0.0
+    for event in trace["traceEvents"] if isinstance(trace, dict) else trace:
+        if event.get("ph") == "v":
+            size = event["args"]["dumps"].get("allocators", {}).get("cc/image_memory", {}).get("attrs", {}).get("size")
+            total += int(size["value"], 16) / 2**20 if size else 0.0
+    return total

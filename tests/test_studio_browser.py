@@ -22,7 +22,13 @@ import pytest
 
 from tactile_studio.data.episodes import EpisodeStore  # noqa: E402
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
-from tests.browser import chromium_context, playwright_api, studio_page  # skips this module without a browser
+from tests.browser import (  # skips this module without a browser
+    chromium_context,
+    live_picture,
+    playwright_api,
+    studio_page,
+    wait_for_a_new_picture,
+)
 from tests.support import free_port, wait_until  # noqa: E402
 
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -78,12 +84,9 @@ def shot(page, name: str) -> Path:
 
 def test_page_connects_and_live_image_updates(page):
     page.get_by_role("button", name="STOP").wait_for()
-    image = image_after(page, "Sensor (native)")
-    image.wait_for()
-    first = wait_until(lambda: image.get_attribute("src"), what="a live frame")
-    # the simulated sensor's noise changes every frame, so a live view changes its src
-    playwright_api.expect(image).not_to_have_attribute("src", first, timeout=WAIT_MS)
-    image_after(page, "Model image (48x64)").wait_for()
+    image = live_picture(page, "Sensor (native)")
+    wait_for_a_new_picture(image, WAIT_MS)  # the simulated sensor's noise changes every frame
+    wait_for_a_new_picture(live_picture(page, "Model image (48x64)"), WAIT_MS)
 
 
 def test_share_button_is_hidden(page):
@@ -139,9 +142,7 @@ def test_a_page_from_another_origin_cannot_connect(studio, page, tmp_path):
         finally:
             other.close()
     # the studio's own page is still connected and live
-    image = image_after(page, "Sensor (native)")
-    src = image.get_attribute("src")
-    playwright_api.expect(image).not_to_have_attribute("src", src, timeout=WAIT_MS)
+    wait_for_a_new_picture(live_picture(page, "Sensor (native)"), WAIT_MS)
 
 
 def test_live_view_runs_at_25_fps(studio, page):

@@ -20,11 +20,14 @@ import numpy as np
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
+from tactile_studio.studio.live import GOAL_VIEW_LABEL  # noqa: E402
 from tests.browser import (  # skips this module without a browser
     chromium_context,
+    live_picture,
     playwright_api,
     studio_page,
     upload_goal,
+    wait_for_a_new_picture,
 )
 from tests.support import free_port, wait_until  # noqa: E402
 
@@ -125,10 +128,17 @@ def test_the_goal_view_follows_the_captured_goal(studio, page):
     # the floating goal view shows goal | live | difference and the distance, at the goal: ~0 mm
     distance = page.locator("p", has_text="Distance to goal-001")
     expect(distance.first).to_contain_text("pressure centre")
-    goal_image = page.locator('xpath=//p[contains(., "Distance to goal-001")]/following::img[1]')
+    goal_image = live_picture(page, GOAL_VIEW_LABEL)
     expect(goal_image).to_be_visible()
-    assert goal_image.evaluate("img => img.naturalWidth") >= 900  # three native frames side by side
-    assert goal_image.evaluate("img => img.getBoundingClientRect().width") >= 600  # large on the page
+    wait_for_a_new_picture(goal_image, WAIT_MS)
+    assert goal_image.evaluate("canvas => canvas.width") >= 900  # three native frames side by side
+    assert goal_image.evaluate("canvas => canvas.getBoundingClientRect().width") >= 600  # large on the page
+    goal_image.click()  # enlarged over the page, live; Esc closes it
+    enlarged = live_picture(page, f"{GOAL_VIEW_LABEL} (enlarged)")
+    expect(enlarged).to_be_visible()
+    assert enlarged.bounding_box()["width"] > goal_image.bounding_box()["width"] * 1.5
+    page.keyboard.press("Escape")
+    expect(enlarged).to_have_count(0)
     # the Goals tab shows the active goal at the sensor's size, with its truth
     expect(page.locator("p", has_text="ground truth: contact centre").first).to_be_visible()
     active = page.locator('xpath=//*[normalize-space(text())="Active goal"]/following::img[1]')

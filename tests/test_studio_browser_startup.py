@@ -21,7 +21,14 @@ from pathlib import Path
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig  # noqa: E402
-from tests.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, playwright_api  # skips this module without a browser
+from tests.browser import (  # skips this module without a browser
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    VIEWPORT,
+    live_picture,
+    playwright_api,
+    wait_for_a_new_picture,
+)
 from tests.support import free_port  # noqa: E402
 
 WAIT_MS = 60_000  # this machine's two cores are shared: a software-drawn 3D view makes the page slow
@@ -61,15 +68,8 @@ def open_page(browser, url: str):
         page.close()
 
 
-def live_image(page):
-    return page.locator('xpath=//*[normalize-space(text())="Sensor (native)"]/following::img[1]')
-
-
 def wait_for_live_updates(page) -> None:
-    image = live_image(page)
-    image.wait_for()
-    first = image.get_attribute("src")
-    playwright_api.expect(image).not_to_have_attribute("src", first or "", timeout=WAIT_MS)
+    wait_for_a_new_picture(live_picture(page, "Sensor (native)"), WAIT_MS)
 
 
 def scene_node(page, name: str):
@@ -186,34 +186,3 @@ def test_pause_3d_view_hides_the_scene_and_the_live_image_goes_on(browser, ball_
         playwright_api.expect(page.get_by_label("Pause 3D view")).not_to_be_checked(timeout=WAIT_MS)
         page.wait_for_function(f"() => ({SCENE_NODE_JS})('/gantry')?.visible === true", timeout=WAIT_MS)
         page.wait_for_function(f"() => Math.abs(({XCAR_X_JS})() + 0.2) < 1e-3", timeout=WAIT_MS)  # x = -2 mm
-
-
-def test_a_live_image_is_one_html_img_with_the_picture_inline():
-    import base64
-
-    import cv2
-    import numpy as np
-
-    from tactile_studio.studio.liveimage import LiveImage
-
-    class Html:
-        def __init__(self, content, visible):
-            self.content, self.visible = content, visible
-
-    class Gui:
-        def add_html(self, content, *, visible=True):
-            self.html = Html(content, visible)
-            return self.html
-
-    gui = Gui()
-    live = LiveImage(gui, np.zeros((240, 320, 3), np.uint8), label="Sensor <native>", format="png")
-    picture = np.zeros((240, 320, 3), np.uint8)
-    picture[:, :160] = (255, 0, 0)
-    live.image = picture
-    markup = gui.html.content
-    assert "Sensor &lt;native&gt;" in markup and markup.count("<img") == 1 and 'width="320" height="240"' in markup
-    data = base64.b64decode(re.search(r'src="data:image/png;base64,([^"]+)"', markup).group(1))
-    decoded = cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    assert np.array_equal(decoded, picture) and live.image is not None
-    live.visible = False
-    assert gui.html.visible is False

@@ -15,7 +15,7 @@ import re
 import pytest
 
 from tactile_studio.studio.app import Studio, StudioConfig
-from tests.browser import playwright_api, studio_in_browser  # skips this module without a browser
+from tests.browser import live_picture, playwright_api, studio_in_browser  # skips this module without a browser
 from tests.support import free_port, wait_until
 
 expect = playwright_api.expect
@@ -38,8 +38,8 @@ def page(studio, tmp_path_factory):
 
 
 def _sensor_src(page) -> str:
-    image = page.locator('xpath=//*[normalize-space(text())="Sensor (native)"]/following::img[1]')
-    return image.get_attribute("src") or ""
+    """The live picture on show, as a data URL of its canvas."""
+    return live_picture(page, "Sensor (native)").evaluate("canvas => canvas.toDataURL()")
 
 
 def _episode_shown(page) -> int | None:

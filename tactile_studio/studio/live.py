@@ -39,6 +39,7 @@ DIFF_GAIN = 4.0  # the difference view multiplies |frame - background| by this
 GOAL_VIEW_EVERY = 6  # the goal view is redrawn every 6th live frame (~5 Hz): a comparison, not a video,
 # and each redraw costs the browser a decode and a layout (a loaded machine felt 10 Hz)
 GOAL_TEXT_EVERY_S = 0.5  # the distance line changes at most twice a second (the noise moves its last digit)
+GOAL_VIEW_LABEL = "Goal, live and difference"  # the goal view picture's accessible name
 GOAL_VIEW_WIDTH_PX = 620  # the floating window's width: it fits between the two docked columns at 1400 px
 CONTACT_LEVEL = RunConfig().contact_deviation  # below this image change (levels) a frame shows no contact
 GOAL_COLOR = (60, 220, 90)  # the goal's centroid, drawn on every tile
@@ -189,10 +190,12 @@ class GoalView:
         self.window = gui.add_panel(visible=False)
         with self.window.add_tab("Goal | live | difference", "target"):
             self.distance = gui.add_markdown("**Distance to the goal:** -")
-            self.image = gui.add_image(np.full((h, 3 * w + 16, 3), BACKGROUND, np.uint8),
-                                       format="jpeg", jpeg_quality=85)
+            # a LiveImage, not gui.add_image: a new <img> picture 5 times a second fills the browser's
+            # decode cache with 1 MB pictures (see studio/liveimage.py)
+            self.image = LiveImage(gui, np.full((h, 3 * w + 16, 3), BACKGROUND, np.uint8), label=GOAL_VIEW_LABEL,
+                                   caption=False, format="jpeg", jpeg_quality=85, enlarge=True)
             gui.add_markdown("green: the goal's pressure centre, red: the live one (centroid of the squared "
-                             "difference to the no-contact frame); hover the image and click ⤢ to enlarge")
+                             "difference to the no-contact frame); click the image to enlarge it")
         self.window.float(x=8, y=-8, width=GOAL_VIEW_WIDTH_PX)
         self.name: str | None = None
         self.goal: np.ndarray | None = None  # native RGB uint8
@@ -260,7 +263,8 @@ class LivePanel:
     def __init__(self, gui, native_size: tuple[int, int], state=None):
         h, w = native_size
         # LiveImage, not gui.add_image: 30 pictures a second through viser's image element end in
-        # React error #185 on a busy page (see studio/liveimage.py)
+        # React error #185 on a busy page, and every <img> picture stays decoded in the browser's
+        # cache (see studio/liveimage.py)
         self.frame = LiveImage(gui, np.zeros((h, w, 3), np.uint8), label="Sensor (native)", format="jpeg",
                                jpeg_quality=85)
         self.model = LiveImage(gui, np.zeros((48 * MODEL_SCALE, 64 * MODEL_SCALE, 3), np.uint8),
