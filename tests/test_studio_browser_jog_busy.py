@@ -58,7 +58,7 @@ def open_page(studio, context):
     page.set_default_timeout(WAIT_MS)
     page.goto(studio.url)
     page.get_by_role("button", name="+X", exact=True).wait_for()
-    assert page.locator("canvas").last.is_visible()
+    assert page.locator("canvas:not([aria-label])").last.is_visible()  # the 3D view (the live pictures are labelled)
     jog = studio.panels["jog"]
     wait_until(lambda: any(jog.wire.carries(c) for c in set(studio.server.get_clients()) - before),
                timeout_s=WAIT_MS / 1000, what="the page's jog wire to say hello")
