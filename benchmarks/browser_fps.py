@@ -13,6 +13,7 @@ a GPU) unless ``--gpu`` is given. Prints one line per phase with the median of 1
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import sys
 import tempfile
@@ -40,6 +41,29 @@ WINDOWS_JS = """([t0, t1]) => {
   for (let s = t0; s + 1000 <= t1; s += 1000) out.push(f.filter(t => t >= s && t < s + 1000).length);
   return out;
 }"""
+
+
+@contextlib.contextmanager
+def stage_shuttling(studio):
+    """The studio's stage moving back and forth between x = -2 and 2 mm for the block (a thread)."""
+    moving = threading.Event()
+
+    def shuttle():
+        x = 2.0
+        while moving.is_set():
+            studio.state.post_move_to((x, 0.0, 8.0))
+            while moving.is_set() and not studio.state.motion_idle():
+                time.sleep(0.02)
+            x = -x
+
+    moving.set()
+    worker = threading.Thread(target=shuttle, daemon=True)
+    worker.start()
+    try:
+        yield
+    finally:
+        moving.clear()
+        worker.join(10)
 
 
 def phase(page, seconds: float) -> float:
@@ -74,25 +98,11 @@ def main() -> None:
                 time.sleep(2.0)  # the first frames and the scene settle
                 results = {"3D view on, stage still": phase(page, args.seconds)}
 
-                moving = threading.Event()
-
-                def shuttle():
-                    x = 2.0
-                    while moving.is_set():
-                        studio.state.post_move_to((x, 0.0, 8.0))
-                        while moving.is_set() and not studio.state.motion_idle():
-                            time.sleep(0.02)
-                        x = -x
-
-                moving.set()
-                worker = threading.Thread(target=shuttle, daemon=True)
-                worker.start()
-                results["3D view on, stage moving"] = phase(page, args.seconds)
-                page.get_by_label("Pause 3D view").check()
-                time.sleep(1.0)
-                results["3D view paused, stage moving"] = phase(page, args.seconds)
-                moving.clear()
-                worker.join(10)
+                with stage_shuttling(studio):
+                    results["3D view on, stage moving"] = phase(page, args.seconds)
+                    page.get_by_label("Pause 3D view").check()
+                    time.sleep(1.0)
+                    results["3D view paused, stage moving"] = phase(page, args.seconds)
                 browser.close()
         finally:
             studio.close()

@@ -26,12 +26,12 @@ import os
 import re
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.browser_fps import stage_shuttling  # noqa: E402
 from tests.browser import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, decoded_images_mb, playwright_api  # noqa: E402
 from tests.support import free_port  # noqa: E402
 
@@ -108,36 +108,22 @@ def main() -> None:
                     while studio.state.active_goal is None:
                         time.sleep(0.1)
 
-                moving = threading.Event()
-
-                def shuttle():
-                    x = 2.0
-                    while moving.is_set():
-                        studio.state.post_move_to((x, 0.0, 8.0))
-                        while moving.is_set() and not studio.state.motion_idle():
-                            time.sleep(0.02)
-                        x = -x
-
-                moving.set()
-                worker = threading.Thread(target=shuttle, daemon=True)
-                worker.start()
-                print(f"{'min':>4} {'renderer+gpu':>13} {'largest':>9} {'js heap':>8} {'decoded':>8} "
-                      f"{'drawn/s':>8} {'load':>5}", flush=True)
-                t0 = time.monotonic()
-                drawn_before = page.evaluate(FRAMES_JS)
-                for minute in range(1, int(round(args.minutes)) + 1):
-                    time.sleep(max(0.0, t0 + 60 * minute - time.monotonic()))
-                    memory = chromium_memory()
-                    heap = {m["name"]: m["value"] for m in page_cdp.send("Performance.getMetrics")["metrics"]}
-                    drawn = page.evaluate(FRAMES_JS)
-                    rate = "-" if drawn is None or drawn_before is None else f"{(drawn - drawn_before) / 60:.1f}"
-                    drawn_before = drawn
-                    largest = max(memory, key=memory.get)
-                    rows.append((minute, sum(memory.values()), memory[largest]))
-                    print(f"{minute:4d} {rows[-1][1]:10.0f} MB {rows[-1][2]:6.0f} MB {heap['JSHeapUsedSize'] / MB:5.0f} MB "
-                          f"{decoded_images_mb(browser_cdp):5.0f} MB {rate:>8} {os.getloadavg()[0]:5.1f}", flush=True)
-                moving.clear()
-                worker.join(10)
+                with stage_shuttling(studio):
+                    print(f"{'min':>4} {'renderer+gpu':>13} {'largest':>9} {'js heap':>8} {'decoded':>8} "
+                          f"{'drawn/s':>8} {'load':>5}", flush=True)
+                    t0 = time.monotonic()
+                    drawn_before = page.evaluate(FRAMES_JS)
+                    for minute in range(1, int(round(args.minutes)) + 1):
+                        time.sleep(max(0.0, t0 + 60 * minute - time.monotonic()))
+                        memory = chromium_memory()
+                        heap = {m["name"]: m["value"] for m in page_cdp.send("Performance.getMetrics")["metrics"]}
+                        drawn = page.evaluate(FRAMES_JS)
+                        rate = "-" if drawn is None or drawn_before is None else f"{(drawn - drawn_before) / 60:.1f}"
+                        drawn_before = drawn
+                        largest = max(memory, key=memory.get)
+                        rows.append((minute, sum(memory.values()), memory[largest]))
+                        print(f"{minute:4d} {rows[-1][1]:10.0f} MB {rows[-1][2]:6.0f} MB {heap['JSHeapUsedSize'] / MB:5.0f} MB "
+                              f"{decoded_images_mb(browser_cdp):5.0f} MB {rate:>8} {os.getloadavg()[0]:5.1f}", flush=True)
                 browser.close()
         finally:
             studio.close()

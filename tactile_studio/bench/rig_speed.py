@@ -25,6 +25,7 @@ class RigSpeed:
     median_step_s: float
     median_physics_s: float
     median_render_s: float
+    median_cpu_s: float  # this process's CPU per step (time.process_time): less disturbed by other work
     cpu_per_wall: float  # ~1.0 means one core was used
     mean_move_mm: float
 
@@ -56,7 +57,7 @@ def measure_rig_speeds(task: str, *, levels: tuple[str, ...] = LEVELS, steps: in
         for rig in rigs:
             rig.press(0.8)
             z_contact.append(float(rig.stage.position_mm[2]))
-        times = [{"step": [], "physics": [], "render": [], "moved": []} for _ in rigs]
+        times = [{"step": [], "physics": [], "render": [], "cpu": [], "moved": []} for _ in rigs]
         wall0, cpu0 = time.perf_counter(), time.process_time()
         for _ in range(steps):
             delta = np.array([*rng.uniform(-max_step_mm, max_step_mm, size=2), rng.uniform(-0.5, 0.5)])
@@ -65,11 +66,12 @@ def measure_rig_speeds(task: str, *, levels: tuple[str, ...] = LEVELS, steps: in
                 here = stage.position_mm
                 target = stage.limits.clip(here + delta)
                 target[2] = np.clip(target[2], z0 - 0.7, z0 + 0.3)
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 stage.move_to(*target)
                 t1 = time.perf_counter()
                 to_model_image(rig.sensor.read())
                 t2 = time.perf_counter()
+                t["cpu"].append(time.process_time() - c0)
                 t["step"].append(t2 - t0)
                 t["physics"].append(t1 - t0)
                 t["render"].append(t2 - t1)
@@ -80,5 +82,5 @@ def measure_rig_speeds(task: str, *, levels: tuple[str, ...] = LEVELS, steps: in
             rig.close()
     return [RigSpeed(task=task, level=level, steps=steps, median_step_s=float(np.median(t["step"])),
                      median_physics_s=float(np.median(t["physics"])), median_render_s=float(np.median(t["render"])),
-                     cpu_per_wall=cpu_per_wall, mean_move_mm=float(np.mean(t["moved"])))
+                     median_cpu_s=float(np.median(t["cpu"])), cpu_per_wall=cpu_per_wall, mean_move_mm=float(np.mean(t["moved"])))
             for level, t in zip(levels, times, strict=True)]

@@ -32,12 +32,14 @@ def run(args: argparse.Namespace) -> int:
 
     tasks = SIM_TASKS if args.task == "all" else (args.task,)
     levels = LEVELS if args.level in ("all", "both") else (args.level,)
-    print(f"{'task':6} {'level':8} {'steps/s':>8} {'step ms':>8} {'physics ms':>11} {'render ms':>10} {'mean move mm':>13} {'cpu/wall':>9}")
+    print(f"{'task':6} {'level':8} {'steps/s':>8} {'step ms':>8} {'physics ms':>11} {'render ms':>10} {'cpu ms':>7} {'mean move mm':>13} {'cpu/wall':>9}")
     for task in tasks:
         for r in measure_rig_speeds(task, levels=levels, steps=args.steps, seed=args.seed):
             print(f"{r.task:6} {r.level:8} {r.steps_per_s:8.0f} {r.median_step_s * 1e3:8.2f} "
-                  f"{r.median_physics_s * 1e3:11.2f} {r.median_render_s * 1e3:10.2f} {r.mean_move_mm:13.2f} "
+                  f"{r.median_physics_s * 1e3:11.2f} {r.median_render_s * 1e3:10.2f} {r.median_cpu_s * 1e3:7.2f} "
+                  f"{r.mean_move_mm:13.2f} "
                   f"{r.cpu_per_wall:9.2f}")
     print("medians over the steps; one step = move + physics + 240x320 render + 48x64 image; "
-          "the levels take turns step by step")
+          "the levels take turns step by step; cpu ms: this process's CPU per step, which other work "
+          "on a shared machine disturbs less than the wall time: compare levels by its ratio")
     return 0

@@ -273,13 +273,14 @@ class TileBed:
         return _depths(self.distances_mm(data))
 
     def _follow_field(self, model: mujoco.MjModel, data: mujoco.MjData, candidates: np.ndarray,
-                      touched: np.ndarray, depth: np.ndarray, lowered_mm: Callable[[PixelGrid, float], np.ndarray]) -> None:
+                      overlapped: np.ndarray, touched: np.ndarray, depth: np.ndarray,
+                      lowered_mm: Callable[[PixelGrid, float], np.ndarray]) -> None:
         """Sample the field, lowered by ``REACH_MM``, over the box of candidate tiles (the object's
         penetration is zero away from them): which tiles are within reach, and each near tile's
         share: touched, K x the field's integral over its fully pressed force; only near (within
         ``APPROACH_MM``), its coverage that much deeper. The field lowered by ``L`` is
         ``max(0, h + L)`` of the object's height ``h`` above the surface, so one sample serves
-        every lowering."""
+        every lowering. ``overlapped`` (G, N): which geoms' bounding spheres are over which tiles."""
         n, f = self.SAMPLES, self.gel.relaxed_fraction
         ix, iy = np.divmod(np.nonzero(candidates)[0], self._ny)  # tile order is x-major
         r0, r1 = self._ny - 1 - iy.max(), self._ny - iy.min()  # tile rows run with -y, as the image's
@@ -292,18 +293,17 @@ class TileBed:
         reach = reach.reshape(r1 - r0, n, c1 - c0, n).transpose(0, 2, 1, 3).reshape(len(tiles), n * n)  # per tile
         top = reach.max(axis=1)  # (T,) the object's highest point under each tile, lowered by REACH_MM
         pressed = top > REACH_MM  # the object's surface above the undeformed gel's
-        for tile in tiles[pressed & ~self.live[tiles] & self._overlapped.any(axis=0)[tiles]]:
-            geoms = self._geoms[self._overlapped[:, tile]]  # a miss if one of them is inside the tile
+        for tile in tiles[pressed & ~self.live[tiles] & overlapped.any(axis=0)[tiles]]:
+            geoms = self._geoms[overlapped[:, tile]]  # a miss if one of them is inside the tile
             if min(mujoco.mj_geomDistance(model, data, self.ids[tile], g, MM, None) for g in geoms) < 0:
                 self.missed += 1
         self.reach[:] = False
         self.reach[tiles] = near_top > 0.0
         self.share[:] = 1.0
-        near = top > REACH_MM - APPROACH_MM  # within APPROACH_MM, or touched
-        hit = tiles[near | touched[tiles]]
+        sel = (top > REACH_MM - APPROACH_MM) | touched[tiles]  # within APPROACH_MM, or touched
+        hit = tiles[sel]
         if len(hit) == 0:
             return
-        sel = near | touched[tiles]
         samples = reach[sel]  # (H, n * n)
         # Touched: K x the integral of the penetration of the tile's (recessed) surface.
         recess = (f * self.dashpot_mm[hit])[:, None]
@@ -355,7 +355,6 @@ class TileBed:
         d2 = self._box_distances2(data)
         within = d2 <= self._reach2  # (G, N) bounding spheres within reach of tiles
         candidates = within.any(axis=0)
-        self._overlapped = d2 <= self._radius2  # (G, N) and over them
         if not np.any(candidates):
             if self.live.any() or self.share.min() < 1.0:
                 self.reach[:] = False
@@ -364,7 +363,8 @@ class TileBed:
             return
         if self._since_share_s >= SHARE_EVERY_S - 1e-9 or np.any(touched & (self.share == 1.0)):
             self._since_share_s = 0.0
-            self._follow_field(model, data, candidates, touched, depth, indent_mm)
+            overlapped = d2 <= self._radius2  # (G, N) bounding spheres over tiles
+            self._follow_field(model, data, candidates, overlapped, touched, depth, indent_mm)
         self._assign(model, data, within)
         self._set_stiffness(model)
 
