@@ -57,7 +57,10 @@ def test_the_load_is_the_foundation_under_the_imprint_the_optics_draw(task):
         loads, imprint = held_readings(rig, 0.2)
         ratio = np.median(loads) / np.median(imprint)
         assert np.median(imprint) > 0.1, f"{task}: nothing pressed ({np.median(imprint):.3f} N)"
-        assert 0.75 <= ratio <= 1.3, f"{task}: load {np.median(loads):.2f} N, K x imprint {np.median(imprint):.2f} N"
+        # The load relaxes by up to the gel's relaxed fraction (30 %) under a held press; the
+        # imprint, the object's shape, does not.
+        low = 1.0 - GelBench().relaxed_fraction - 0.05
+        assert low <= ratio <= 1.3, f"{task}: load {np.median(loads):.2f} N, K x imprint {np.median(imprint):.2f} N"
 
 
 def test_a_held_press_relaxes_and_the_gel_recovers_after_a_lift():
@@ -119,14 +122,15 @@ def test_a_stick_cap_is_gripped_and_dragged():
 
 def test_a_ball_in_its_dimple_goes_further_than_a_pure_roller():
     """Between a moving rigid plate and a fixed bowl a ball rolls at half the plate's speed (the
-    bench level: 1.49 mm for a 3 mm drag); in the yielding gel's dimple the rim pushes it too."""
+    bench level: 1.49 mm for a 3 mm drag); in the yielding gel's dimple the rim pushes it too
+    (1.59 mm; 1.63 pressed 1.2 mm, 1.70 in one fast 3 mm jog: docs/yielding-gel.md)."""
     with open_rig(f"sim:ball:{LEVEL}", seed=0) as rig:
         stage, at = pressed(rig, "ball", 0.5, seed=1)
         start = rig.ground_truth().object_pos_mm.copy()
         for _ in range(6):
             at = stage.move_to_holding_depth(at[0] + 0.5, at[1], at[2])
         moved = rig.ground_truth().object_pos_mm - start
-        assert 1.65 <= moved[0] <= 3.0, f"the ball moved {moved[0]:.2f} mm for the carriage's 3"
+        assert 1.55 <= moved[0] <= 3.0, f"the ball moved {moved[0]:.2f} mm for the carriage's 3"
         assert abs(moved[1]) < 0.3
 
 

@@ -11,9 +11,10 @@ foundation's deformation, and the physics' load is ``K`` times that same field, 
 
 In MuJoCo the bed is a grid of box geoms ("tiles") fixed to the pad, each a soft contact (an
 explicit pair with one of the object's geoms) whose stiffness is ``K`` times the tile's area,
-scaled by how much of the tile the object covers (:class:`TileBed`; the impedance held constant, so the force grows
-linearly with the penetration; the time constant of each contact follows from that stiffness
-and the touching body's inverse mass, ``body_invweight0``). One contact per tile (MuJoCo's
+scaled by how much of the tile the object covers (:class:`TileBed`; each contact's impedance is
+held constant, so its force grows linearly with the penetration, and set with its time constant
+from that stiffness and the touching body's inverse mass, ``body_invweight0``: see
+``NORMAL_TIME_CONSTANT_S``). One contact per tile (MuJoCo's
 multi-point convex collision is switched off), so a tile's force is ``K`` x area x its depth. A
 die pressed into the bed therefore sinks its edges and can tilt; a ball sits in a dimple whose
 rim tiles push it sideways as the pad moves; a flat cap is held by many tiles at once.
@@ -55,9 +56,25 @@ from tactile_studio.rig.sim.bench import GelBench
 from tactile_studio.rig.sim.tasks.base import PixelGrid
 
 MM = 1e-3
-# Constant impedance: the soft contact's force is linear in its depth from the first micron on.
-TILE_IMPEDANCE = 0.99
-TILE_SOLIMP = f"{TILE_IMPEDANCE} {TILE_IMPEDANCE} 0.001 0.5 2"
+# Each pair's soft contact. At rest MuJoCo's soft contact pushes with r / ((1 - d) A tc^2) (``d``
+# its impedance, ``A`` the pair's inverse mass as its regulariser R = A (1 - d) / d sees it, ``tc``
+# its time constant), so a tile of stiffness k takes d = 1 - 1 / (k A tc^2) at the fastest time
+# constant, twice the 2 ms step (MuJoCo's stable minimum). Two bounds on d:
+# - Below, the regulariser R may not exceed PAD_REGULARISER_RATIO x the pad's inverse mass, so
+#   the impedance is never below A / (A + that): more, and many contacts on one light free body
+#   (a ball under 6-20 tiles) each push as an explicit penalty, their sum unstable at the step
+#   (the ball was driven 0.4 mm into its bowl in one step). A tile softer than the fastest time
+#   constant allows at that impedance takes a slower time constant instead.
+# - Above, MAX_IMPEDANCE, short of a hard contact.
+# Why not a fixed d near 1 with the time constant following the stiffness (this bed until
+# 2026-12-21): then R is far below the pad's inverse mass, the contact holds the pad to its
+# reference dynamics (13-270 ms for these stiffnesses) and a press is carried by a rigid-seeming
+# gel into the mount's spring: 5 N on the load cell where the foundation said 0.4, and the
+# stick's tiles had not reached their static force after 0.2 s.
+NORMAL_TIME_CONSTANT_S = 0.004
+PAD_REGULARISER_RATIO = 20.0
+MAX_IMPEDANCE = 0.995
+TILE_SOLIMP = f"{MAX_IMPEDANCE} {MAX_IMPEDANCE} 0.001 0.5 2"  # dmin = dmax: the impedance is constant; set per pair
 # The friction rows' own reference: twice the physics step (MuJoCo's stable minimum), so that
 # a gripped object turns with the gel instead of the gel creeping over it.
 FRICTION_TIME_CONSTANT_S = 0.004
@@ -194,16 +211,13 @@ class TileBed:
         self._park_all(model)
 
     def _tune(self, model: mujoco.MjModel, object_body: str) -> None:
-        """Each tile's contact time constant from its stiffness. At rest, MuJoCo's soft contact
-        pushes with ``f = k_ref r / R``, its regulariser ``R = A (1 - d) / d`` (``A``: the pair's
-        inverse mass, the touching body's and the pad's ``body_invweight0``), so a force per depth
-        ``k`` needs ``k_ref = k A (1 - d) / d``, and ``k_ref = 1 / tc^2`` at unit damping ratio
-        gives ``tc = sqrt(d / ((1 - d) k A))``."""
+        """The pair's inverse mass ``A`` as MuJoCo's regulariser sees it (the touching body's and
+        the pad's ``body_invweight0``), and the least impedance it may take (see
+        ``PAD_REGULARISER_RATIO``)."""
         pad = model.body("pad").id
         body = model.body(object_body).id
-        inv_mass = float(model.body_invweight0[body, 0] + model.body_invweight0[pad, 0])
-        d = TILE_IMPEDANCE
-        self.time_constant_s = math.sqrt(d / ((1.0 - d) * self.tile_stiffness_n_per_m * inv_mass))
+        self._inv_mass = float(model.body_invweight0[body, 0] + model.body_invweight0[pad, 0])
+        self.min_impedance = self._inv_mass / (self._inv_mass + PAD_REGULARISER_RATIO * model.body_invweight0[pad, 0])
 
     def reset(self, model: mujoco.MjModel) -> None:
         self.dashpot_mm[:] = 0.0
@@ -391,7 +405,14 @@ class TileBed:
         self._set_stiffness(model)
 
     def _set_stiffness(self, model: mujoco.MjModel) -> None:
-        """Each live pair's time constant from its tile's share (a stiffness ``share * k`` needs
-        ``tc / sqrt(share)``)."""
-        model.pair_solref[:, 0] = self.time_constant_s / np.sqrt(self.share[self._pair_tile])
+        """Each pair's impedance and time constant from its tile's stiffness (``share * k``): the
+        fastest time constant with ``d = 1 - 1 / (k A tc^2)``, or, for a tile too soft for
+        that, the least impedance and the time constant that stiffness needs."""
+        k_a = self.share[self._pair_tile] * (self.tile_stiffness_n_per_m * self._inv_mass)
+        dmin = self.min_impedance
+        fast = k_a * NORMAL_TIME_CONSTANT_S**2 >= 1.0 / (1.0 - dmin)
+        d = np.where(fast, np.minimum(1.0 - 1.0 / (k_a * NORMAL_TIME_CONSTANT_S**2), MAX_IMPEDANCE), dmin)
+        model.pair_solimp[:, 0] = d
+        model.pair_solimp[:, 1] = d
+        model.pair_solref[:, 0] = np.where(fast, NORMAL_TIME_CONSTANT_S, np.sqrt(1.0 / ((1.0 - dmin) * k_a)))
         model.pair_solref[:, 1] = 1.0

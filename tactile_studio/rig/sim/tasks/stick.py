@@ -77,8 +77,8 @@ class StickTask(SimTask):
 
     @property
     def gel_geoms(self) -> tuple[str, ...]:
-        if self.flat:
-            return tuple(f"bump{i}" for i in range(len(self.bump_centres_mm())))
+        if self.flat:  # the cap's cylinder, its top the bumps' tops (a bump sunk past its radius has no normal)
+            return ("cap",)
         return ("dome",)
 
     def bump_centres_mm(self) -> np.ndarray:
