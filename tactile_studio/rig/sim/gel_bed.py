@@ -75,6 +75,12 @@ NORMAL_TIME_CONSTANT_S = 0.004
 PAD_REGULARISER_RATIO = 20.0
 MAX_IMPEDANCE = 0.995
 TILE_SOLIMP = f"{MAX_IMPEDANCE} {MAX_IMPEDANCE} 0.001 0.5 2"  # dmin = dmax: the impedance is constant; set per pair
+# The friction rows' impedance is the normal's with its regulariser divided by the world's
+# impratio: MuJoCo's soft friction lets a gripped object creep at a rate that grows with
+# 1 - d. At the bench's impratio of 10 the die rolled 2.9 degrees per mm of drag under a
+# perfect-grip 4 (the gel creeping over it); at 100, 3.7 (the real gel's shear, G / h over the
+# face, would lag some 0.1 of the drag, and is drawn by the optics, not in the physics).
+YIELDING_IMPRATIO = 100
 # The friction rows' own reference: twice the physics step (MuJoCo's stable minimum), so that
 # a gripped object turns with the gel instead of the gel creeping over it.
 FRICTION_TIME_CONSTANT_S = 0.004

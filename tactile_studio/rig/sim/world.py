@@ -25,7 +25,7 @@ import numpy as np
 
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.sim.bench import GelBench
-from tactile_studio.rig.sim.gel_bed import TileBed, bed_xml, pool_size
+from tactile_studio.rig.sim.gel_bed import YIELDING_IMPRATIO, TileBed, bed_xml, pool_size
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, PixelGrid, SimTask
 
 MM = 1e-3  # metres per millimetre
@@ -71,9 +71,10 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
     the gel's surface, its spring the gel."""
     pad_mass = cfg.pad_mass_kg
     k = cfg.gel_stiffness_n_per_mm * 1000.0
-    pad_z, tiles, park, pairs = 0.002, "", "", ""
+    pad_z, tiles, park, pairs, impratio = 0.002, "", "", "", 10
     if gel is not None and gel.yields:
         pad_mass, k = gel.mount_mass_kg, gel.mount_stiffness_n_per_mm * 1000.0
+        impratio = YIELDING_IMPRATIO
         pad_z = gel.thickness_mm * MM + 0.002  # the backing, behind the layer
         tiles, park, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, pool,
                                      task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim)
@@ -83,7 +84,7 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
     return f"""
 <mujoco model="tactile-rig-{task.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{cfg.timestep_s}" integrator="implicitfast" cone="elliptic" impratio="10"
+  <option timestep="{cfg.timestep_s}" integrator="implicitfast" cone="elliptic" impratio="{impratio}"
           {task.option_xml}/>
   <asset>{task.assets_xml()}</asset>
   <worldbody>
