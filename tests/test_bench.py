@@ -66,12 +66,18 @@ def test_ball_results_match_the_schema(tmp_path):
 
 def test_die_reports_a_success_rate_and_all_writes_a_combined_table(tmp_path):
     base = BenchConfig(episodes=1, run=RunConfig(steps=2), controllers=("centroid",))
-    results = run_bench(["die", "ball"], base, tmp_path, load=None)
+    results = run_bench(["die", "stick"], base, tmp_path, load=None)
     check_schema(results[0], "die", 1, ("centroid",))
-    assert isinstance(results[0]["controllers"]["centroid"]["success_rate"], float)
-    assert (tmp_path / "die" / "results.json").is_file() and (tmp_path / "ball" / "fig_mse.png").is_file()
+    die, stick = results[0]["controllers"]["centroid"], results[1]["controllers"]["centroid"]
+    assert isinstance(die["success_rate"], float)
+    # the die's runs that tipped it at all, from the face seen at every step; the stick's deflection error
+    faces = read_run(tmp_path / "die" / die["episodes"][0]["run"]).arrays["truth_die_face"]
+    assert die["tipped_runs"] == int(bool((faces != faces[0]).any()))
+    assert stick["tipped_runs"] is None and stick["median_deflection_err_deg"] >= 0
+    assert (tmp_path / "die" / "results.json").is_file() and (tmp_path / "stick" / "fig_mse.png").is_file()
     table = (tmp_path / "table1.md").read_text()
-    assert "die: success" in table and "ball: median L2" in table
+    assert "die: success" in table and "stick: median L2" in table
+    assert f"; tipped in {die['tipped_runs']} |" in table and f"({stick['median_deflection_err_deg']:.1f}°)" in table
 
 
 def test_bench_config_errors():

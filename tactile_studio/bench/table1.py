@@ -163,6 +163,9 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
             "median_mse": median_or_none([e["mse"] for e in eps]),
             "success_rate": (float(np.mean(success)) if by_face and eps else None),
             "successes": int(sum(bool(s) for s in success)) if by_face else None,
+            # the die: runs whose top face changed at any step (a tip, whether or not to the goal)
+            "tipped_runs": (int(sum(bool(e.get("tipped")) for e in eps))
+                            if by_face and any(e.get("tipped") is not None for e in eps) else None),
             "p90_l2_mm": _percentile([e["l2_mm"] for e in eps], 90),
             "median_deflection_err_deg": median_or_none([e["deflection_err_deg"] for e in eps])
             if any(e["deflection_err_deg"] is not None for e in eps) else None,
@@ -221,10 +224,20 @@ def table_markdown(all_results: list[dict]) -> str:
             if c is None:
                 cells.append("-")
             elif task_spec(r["task"]).metric == "face":
-                cells.append(f"{100 * c['success_rate']:.1f} % ({c['successes']}/{len(c['episodes'])})")
+                tipped = c.get("tipped_runs")
+                cells.append(f"{100 * c['success_rate']:.1f} % ({c['successes']}/{len(c['episodes'])})"
+                             + ("" if tipped is None else f"; tipped in {tipped}"))
             else:
-                cells.append(_fmt(c["median_l2_mm"], ".2f"))
+                deflection = c.get("median_deflection_err_deg")
+                cells.append(_fmt(c["median_l2_mm"], ".2f") + ("" if deflection is None else f" ({deflection:.1f}°)"))
         lines.append(f"| {LABELS[name]} | " + " | ".join(cells) + " |")
+    notes = []
+    if any(c.get("median_deflection_err_deg") is not None for r in all_results for c in r["controllers"].values()):
+        notes.append("Stick: in brackets, the median error of the stick's final deflection against the goal's, degrees.")
+    if any(c.get("tipped_runs") is not None for r in all_results for c in r["controllers"].values()):
+        notes.append("Die: tipped in = the runs in which the die's top face changed at all.")
+    if notes:
+        lines += ["", " ".join(notes)]
     if "centroid_p" in names:
         lines.append("")
         lines.append("The proportional centroid controller (step = gain x centroid error) is a stronger baseline "

@@ -94,9 +94,11 @@ def run_trial(rig, cfg, predictor, index: int, out: Path | None) -> Trial:
                                  f"{record.info['failed']}" + (f" (its steps: {run_dir})" if run_dir else ""))
         m = record.metrics
         final = m.get("final_truth") or {}
+        faces = record.arrays.get("truth_die_face")  # the die's top face at every observation of the run
         entries[name] = {"l2_mm": m["l2_mm"], "mse": m["mse"], "success": m["success"],
                          "goal_face": goal.truth["die_top_face"], "final_face": final.get("die_top_face"),
                          "deflection_err_deg": m.get("deflection_err_deg"),
+                         "tipped": None if faces is None or len(faces) == 0 else bool(np.any(faces != faces[0])),
                          "run": None if run_dir is None else str(run_dir.relative_to(out))}
         if name in PLANNERS:
             replan[name] = record.arrays["replan_s"][record.arrays["planned"]].tolist()

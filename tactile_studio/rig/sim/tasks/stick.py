@@ -82,10 +82,14 @@ class StickTask(SimTask):
         return ("dome",)
 
     def bump_centres_mm(self) -> np.ndarray:
-        """(N, 2) cap-local (u, v) of the flat cap's grip bumps: the centre and a ring."""
-        a = np.arange(self.bump_count) * 2.0 * np.pi / self.bump_count
-        ring = self.bump_ring_mm * np.stack([np.cos(a), np.sin(a)], axis=1)
-        return np.vstack([[0.0, 0.0], ring])
+        """(N, 2) cap-local (u, v) of the flat cap's grip bumps: the centre and a ring (computed
+        once: the relief asks for them every frame and every bed update)."""
+        if getattr(self, "_bump_centres", None) is None:
+            a = np.arange(self.bump_count) * 2.0 * np.pi / self.bump_count
+            ring = self.bump_ring_mm * np.stack([np.cos(a), np.sin(a)], axis=1)
+            self._bump_centres = np.vstack([[0.0, 0.0], ring])
+            self._bump_centres.flags.writeable = False
+        return self._bump_centres
 
     @property
     def cap_top_mm(self) -> float:
