@@ -106,9 +106,10 @@ def studio_command(rig: str, workspace: Path):
     assert proc.returncode == 0 and "Traceback" not in text, text
 
 
-@pytest.mark.parametrize("task", ["ball", "stick", "die"])
-def test_the_studio_command_serves_a_working_page_on_every_rig(browser, tmp_path, task):
-    with studio_command(f"sim:{task}", tmp_path / "recordings") as url, open_page(browser, url) as (page, _):
+@pytest.mark.parametrize("rig", ["sim:ball", "sim:stick", "sim:die", "sim:die:yielding"])
+def test_the_studio_command_serves_a_working_page_on_every_rig(browser, tmp_path, rig):
+    task = rig.split(":")[1]
+    with studio_command(rig, tmp_path / "recordings") as url, open_page(browser, url) as (page, _):
         page.get_by_role("button", name="STOP").wait_for()
         wait_for_live_updates(page)
         node = page.wait_for_function(SCENE_NODE_JS, arg=OBJECT_NODE[task], timeout=WAIT_MS).json_value()
@@ -120,7 +121,7 @@ def test_the_studio_command_serves_a_working_page_on_every_rig(browser, tmp_path
                                        timeout=WAIT_MS).json_value()
         assert drawn > 0
         page.wait_for_timeout(1000)  # a frame of the scene for the picture
-        page.screenshot(path=f"/tmp/startup_{task}.png")
+        page.screenshot(path=f"/tmp/startup_{rig.replace(':', '_')}.png")
 
 
 @pytest.fixture(scope="module")
