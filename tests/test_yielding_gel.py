@@ -83,15 +83,15 @@ def test_a_held_press_relaxes_and_the_gel_recovers_after_a_lift():
 def test_a_dragged_die_tips_in_most_directions_under_the_force_limit():
     """Pressed 1 mm past first contact (as far as the 6 N limit lets it) and dragged 8 mm in
     1 mm moves: its edges sink in, it tilts and goes over. ``benchmarks/die_drag_tips.py
-    --level yielding --drag 8`` (the same resets): 6 of 8, peak 5.5 N; the two drags aimed at a
+    --level yielding --drag 8`` (the same resets): 6 of 8, peak 5.8 N; the two drags aimed at a
     vertex lift the die onto it and never tip. The bench plate: 4 of 8 here. The die's path
     parts at the first move under a rounding difference (tests/pins.py), so one direction's
     outcome may differ on another machine: the test asks for 5.
 
     Not met: the issue's 6 mm. Over 6 mm the die tips in 2 of 8 (the bench plate: 2): a top
     held perfectly reaches the tipping point (21 deg) only after 5.2 mm
-    (benchmarks/die_tip_statics.py), and the gel's shear and its friction's creep (3.1 deg
-    per mm of drag, against 4 for a perfect grip) take the rest."""
+    (benchmarks/die_tip_statics.py), and its friction's creep (it rolls 3.5 deg per mm of
+    drag, against 4 for a perfect grip) takes the rest: at 6 mm it is at 21 deg, not over."""
     tips, peak = 0, 0.0
     with open_rig(f"sim:die:{LEVEL}", seed=0) as rig:
         for direction in range(0, 360, 45):
