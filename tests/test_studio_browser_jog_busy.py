@@ -27,8 +27,9 @@ HOLD_S = 3.0
 START_MM = (-12.0, 0.0, 8.5)  # 26 mm of travel ahead in +x: the hold never reaches the edge
 # While held, the stage travels feed x (hold - HOLD_START_S): a press becomes a hold after 0.4 s.
 DISTANCE_TOLERANCE = 0.15  # of that distance, either way (measured: 1.7 % short, the jog's start)
-# A page busy drawing a frame in software handles the release when that frame ends (measured
-# 0.1-0.6 s late on this 2-core machine); the studio stops the stage as soon as it hears of it.
+# A page busy drawing a frame in software handles the release when that frame ends; the studio
+# stops the stage as soon as it hears of it. Its longest frames with 3 busy processes on this 2-core
+# machine: 0.22-0.35 s (viser's shadows, which the studio turns off: 0.41-0.69 s, and CI saw 1.3 s).
 STOP_WITHIN_S = 1.0  # from letting the mouse button go to the stage standing still
 SERVER_STOP_WITHIN_S = 0.5  # from the release reaching the studio to the stage standing still
 # A page closed mid-hold: its worker's messages stop when chromium tears it down (a busy page's

@@ -14,6 +14,12 @@ itself (:class:`SceneThrottle`): while the machine (or the object) moves it foll
 under ``SLOW_PAGE_FPS`` (the jog wire's report, :mod:`~tactile_studio.studio.jogwire`); once
 everything is still it shows the true final pose at once.
 
+The default lights cast no shadows. Drawn in software, a page composites the 3D view by reading
+its pixels back, and the page's main thread waits for that frame to be drawn: with viser's
+shadows on, 500-830 ms per frame (median 498 ms; Chromium's trace, a 3 s hold with two busy
+processes on 2 cores), 205-254 ms without. A release of a jog button waits for that frame to end
+(CI saw 1.3 s), and the shadows under a box on a plate show little.
+
 "Pause 3D view" (:meth:`Stage3D.add_pause_switch`) hides the scene and stops sending it
 updates: the live image gets the browser to itself; resumed, the scene catches up at once.
 """
@@ -109,6 +115,7 @@ class Stage3D:
         self.scene = scene
         limits = state.limits
         scene.set_up_direction("+z")
+        scene.configure_default_lights(enabled=True, cast_shadow=False)  # see the module's docstring
         self._roots = [  # the top-level nodes, hidden together while the view is paused
             scene.add_grid("/grid", width=30.0, height=30.0, cell_size=1.0, section_size=5.0, position=(0, 0, -0.81)),
             scene.add_box("/base", color=(88, 92, 100), dimensions=_mm((180, 160, 8)), position=_mm((0, 0, -4.05))),
