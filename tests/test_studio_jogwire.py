@@ -180,9 +180,13 @@ class FakeScene:
 
     def __init__(self):
         self.nodes = {}
+        self.lights = None  # what configure_default_lights was given
 
     def set_up_direction(self, direction):
         pass
+
+    def configure_default_lights(self, enabled=True, cast_shadow=True):
+        self.lights = {"enabled": enabled, "cast_shadow": cast_shadow}
 
     def __getattr__(self, name):
         if not name.startswith("add_"):
@@ -219,3 +223,11 @@ def test_a_moving_scene_follows_at_the_throttled_rate_and_ends_at_the_true_posit
     clock[0] += 1 / 30
     stage.update(sample(x, moving=False))  # stopped: the true final pose at once, whatever the throttle
     assert stage.xcar.position[0] / 0.1 == pytest.approx(x)
+
+
+def test_the_scene_casts_no_shadows():
+    """A page drawing the 3D view in software waits for each frame, and a jog's release waits with
+    it: viser's shadows doubled that wait (stage3d.py's docstring), so the studio turns them off."""
+    scene = FakeScene()
+    Stage3D(scene, SimpleNamespace(limits=Limits((-14.0, 14.0), (-14.0, 14.0), (4.5, 30.0)), task="ball", start_mm=None))
+    assert scene.lights == {"enabled": True, "cast_shadow": False}
