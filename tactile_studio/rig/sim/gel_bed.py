@@ -14,7 +14,7 @@ explicit pair with one of the object's geoms) whose stiffness is ``K`` times the
 scaled by how much of the tile the object covers (:class:`TileBed`; each contact's impedance is
 held constant, so its force grows linearly with the penetration, and set with its time constant
 from that stiffness and the touching body's inverse mass, ``body_invweight0``: see
-``NORMAL_TIME_CONSTANT_S``). One contact per tile (MuJoCo's
+``TIME_CONSTANT_STEPS``). One contact per tile (MuJoCo's
 multi-point convex collision is switched off), so a tile's force is ``K`` x area x its depth. A
 die pressed into the bed therefore sinks its edges and can tilt; a ball sits in a dimple whose
 rim tiles push it sideways as the pad moves; a flat cap is held by many tiles at once.
@@ -59,7 +59,8 @@ MM = 1e-3
 # Each pair's soft contact. At rest MuJoCo's soft contact pushes with r / ((1 - d) A tc^2) (``d``
 # its impedance, ``A`` the pair's inverse mass as its regulariser R = A (1 - d) / d sees it, ``tc``
 # its time constant), so a tile of stiffness k takes d = 1 - 1 / (k A tc^2) at the fastest time
-# constant, twice the 2 ms step (MuJoCo's stable minimum). Two bounds on d:
+# constant, twice the physics step (MuJoCo's stable minimum: it raises any shorter one to that,
+# which would leave d set for a time constant the contact does not have). Two bounds on d:
 # - Below, the regulariser R may not exceed PAD_REGULARISER_RATIO x the pad's inverse mass, so
 #   the impedance is never below A / (A + that): more, and many contacts on one light free body
 #   (a ball under 6-20 tiles) each push as an explicit penalty, their sum unstable at the step
@@ -71,7 +72,7 @@ MM = 1e-3
 # reference dynamics (13-270 ms for these stiffnesses) and a press is carried by a rigid-seeming
 # gel into the mount's spring: 5 N on the load cell where the foundation said 0.4, and the
 # stick's tiles had not reached their static force after 0.2 s.
-NORMAL_TIME_CONSTANT_S = 0.004
+TIME_CONSTANT_STEPS = 2  # each pair's fastest normal time constant, and its friction's, in physics steps
 PAD_REGULARISER_RATIO = 20.0
 MAX_IMPEDANCE = 0.995
 TILE_SOLIMP = f"{MAX_IMPEDANCE} {MAX_IMPEDANCE} 0.001 0.5 2"  # dmin = dmax: the impedance is constant; set per pair
@@ -81,9 +82,8 @@ TILE_SOLIMP = f"{MAX_IMPEDANCE} {MAX_IMPEDANCE} 0.001 0.5 2"  # dmin = dmax: the
 # perfect-grip 4 (the gel creeping over it); at 100, 3.7 (the real gel's shear, G / h over the
 # face, would lag some 0.1 of the drag, and is drawn by the optics, not in the physics).
 YIELDING_IMPRATIO = 100
-# The friction rows' own reference: twice the physics step (MuJoCo's stable minimum), so that
-# a gripped object turns with the gel instead of the gel creeping over it.
-FRICTION_TIME_CONSTANT_S = 0.004
+# The friction rows' own reference is the fastest as well (TIME_CONSTANT_STEPS), so that a gripped
+# object turns with the gel instead of the gel creeping over it.
 # A tile the object's surface is this close to is "near": until the next update it takes the
 # coverage it would have this much deeper (more than a move's travel between two updates).
 APPROACH_MM = 1.0
@@ -125,12 +125,13 @@ def pool_size(pad_half_mm: tuple[float, float], pitch_mm: float, radii_mm: list[
 
 
 def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, pool: int,
-            friction: tuple[float, float, float], condim: int) -> tuple[str, str, str]:
+            friction: tuple[float, float, float], condim: int, timestep_s: float) -> tuple[str, str, str]:
     """MJCF of the tile bed: its tiles, for the pad body (the gel's surface at z = 0, its backing
     ``thickness_mm`` above); the park geom, for the world body; and a ``<contact>`` section of
     ``pool`` pairs (none: ``pool`` 0), all parked, with the task's gel ``friction`` and
-    ``condim``. Explicit pairs, because only a pair has a friction reference of its own
-    (``solreffriction``): the tile's soft normal time constant would let its friction creep.
+    ``condim``, at the physics' ``timestep_s``. Explicit pairs, because only a pair has a friction
+    reference of its own (``solreffriction``): the tile's soft normal time constant would let its
+    friction creep.
     :class:`TileBed` points the pairs at tiles and geoms and sets their normal time constants."""
     centres, _, (px, py) = tile_grid(pad_half_mm, pitch_mm)
     half_h = gel.thickness_mm / 2 * MM
@@ -144,7 +145,7 @@ def bed_xml(gel: GelBench, pad_half_mm: tuple[float, float], pitch_mm: float, po
     pairs = "".join(
         f'\n    <pair geom1="tile0" geom2="{PARK_GEOM}" condim="{condim}" '
         f'friction="{slide} {slide} {torsion} {roll} {roll}" solimp="{TILE_SOLIMP}" '
-        f'solreffriction="{FRICTION_TIME_CONSTANT_S} 1"/>'
+        f'solreffriction="{TIME_CONSTANT_STEPS * timestep_s} 1"/>'
         for _ in range(pool))
     return tiles, park, f"\n  <contact>{pairs}\n  </contact>" if pool else ""
 
@@ -416,9 +417,10 @@ class TileBed:
         that, the least impedance and the time constant that stiffness needs."""
         k_a = self.share[self._pair_tile] * (self.tile_stiffness_n_per_m * self._inv_mass)
         dmin = self.min_impedance
-        fast = k_a * NORMAL_TIME_CONSTANT_S**2 >= 1.0 / (1.0 - dmin)
-        d = np.where(fast, np.minimum(1.0 - 1.0 / (k_a * NORMAL_TIME_CONSTANT_S**2), MAX_IMPEDANCE), dmin)
+        tc = TIME_CONSTANT_STEPS * model.opt.timestep
+        fast = k_a * tc**2 >= 1.0 / (1.0 - dmin)
+        d = np.where(fast, np.minimum(1.0 - 1.0 / (k_a * tc**2), MAX_IMPEDANCE), dmin)
         model.pair_solimp[:, 0] = d
         model.pair_solimp[:, 1] = d
-        model.pair_solref[:, 0] = np.where(fast, NORMAL_TIME_CONSTANT_S, np.sqrt(1.0 / ((1.0 - dmin) * k_a)))
+        model.pair_solref[:, 0] = np.where(fast, tc, np.sqrt(1.0 / ((1.0 - dmin) * k_a)))
         model.pair_solref[:, 1] = 1.0

@@ -77,7 +77,8 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
         impratio = YIELDING_IMPRATIO
         pad_z = gel.thickness_mm * MM + 0.002  # the backing, behind the layer
         tiles, park, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, pool,
-                                     task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim)
+                                     task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim,
+                                     cfg.timestep_s)
     damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
     kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
     hx, hy = (v * MM for v in pad_half_mm)
