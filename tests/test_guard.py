@@ -192,6 +192,26 @@ def test_holding_depth_carries_on_sideways_at_the_relieved_height():
     assert max(force.at(m) for m in stage.moves) <= 1.25 + 1e-9 and guard.force_stops >= 1
 
 
+def test_moves_held_short_are_counted_and_logged_without_flooding(monkeypatch, caplog):
+    """A wall too steep to climb: each move keeps reaching the force limit and holds where the
+    last try stopped. The guard counts them; the log says the first few in full, then the
+    process's count at 10, 100, ... (a die collection held thousands short, one line each)."""
+    from tactile_studio.rig import guard as guard_module
+
+    monkeypatch.setattr(guard_module, "held_short_log", guard_module._HeldShortLog())
+    guard, stage, force = force_guard(lambda x: 5.0 * max(0.0, x - 1.0))  # rises 5 mm per mm past x = 1
+    with caplog.at_level("WARNING", logger="tactile_studio.rig.guard"):
+        for _ in range(25):
+            stage.move_to(0.0, 0.0, 0.5)  # back before the wall (the fake stage itself: nothing pressed there)
+            done = guard.move_to_holding_depth(4.0, 0.0, 0.5)
+            assert done[0] < 4.0 and force() <= 1.0  # held short, under the limit
+    assert guard.held_short == 25 and guard_module.held_short_log.count == 25
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 5, lines  # three in full, that the rest are counted, and the count at 10
+    assert all("kept reaching the limit" in line for line in lines[:3])
+    assert lines[4].startswith("contact guard: 10 moves held short in this process so far")
+
+
 def test_a_move_that_ends_over_the_limit_backs_off():
     guard, stage, force = force_guard(lambda x: 0.6)  # flat: 1 N at z = 0.1
     stage.move_to(0.0, 0.0, 1.0)

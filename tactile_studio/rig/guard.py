@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -50,6 +51,34 @@ MAX_HOLDING_TRIES = 8  # stop-relieve-continue rounds of one move_to_holding_dep
 # times per sub-step: the force then passes the limit by a fortieth of it, not a quarter.
 WATCH_CHECKS_PER_SUBSTEP = 10
 FALLBACK_MAX_FEED_MM_MIN = 1000.0  # max_feed_mm_min of a wrapped stage that does not say
+# A move held short is logged in full this many times per process, then at each power of ten of
+# the process's count: a collection on a yielding die held some 4300 of its 81000 moves short,
+# and one line each buried its progress bar.
+HELD_SHORT_LOGGED_IN_FULL = 3
+
+
+class _HeldShortLog:
+    """How many moves of this process a guard held short, and the warnings that say so (a few
+    in full, then one per power of ten of the count)."""
+
+    def __init__(self):
+        self.count = 0
+        self._lock = threading.Lock()
+
+    def report(self, target: np.ndarray, here: np.ndarray) -> None:
+        with self._lock:
+            self.count += 1
+            n = self.count
+        if n <= HELD_SHORT_LOGGED_IN_FULL:
+            log.warning("contact guard: the move to %s kept reaching the limit; holding at %s", target, here)
+            if n == HELD_SHORT_LOGGED_IN_FULL:
+                log.warning("contact guard: further moves held short are counted, and the count logged at 10, 100, ...")
+        elif n == 10 ** round(math.log10(n)):
+            log.warning("contact guard: %d moves held short in this process so far (the latest: to %s, held at %s)",
+                        n, target, here)
+
+
+held_short_log = _HeldShortLog()
 
 
 @dataclass(frozen=True)
@@ -73,6 +102,8 @@ class GuardedStage:
 
     Attributes:
         force_stops: how many times the force limit stopped a move (and the guard backed off).
+        held_short: how many moves of :meth:`move_to_holding_depth` kept reaching a limit and
+            stayed where the last try stopped (:data:`held_short_log` counts the process's).
         last_deviation, last_force_n: the latest readings.
     """
 
@@ -87,6 +118,7 @@ class GuardedStage:
         self.last_deviation: float | None = None
         self.last_force_n: float | None = None
         self.force_stops = 0
+        self.held_short = 0
 
     # ----------------------------------------------------------------- checks
     @property
@@ -181,7 +213,8 @@ class GuardedStage:
             here = np.asarray(self.stage.position_mm, dtype=float)
             target = target.copy()
             target[2] = min(max(here[2], target[2]) + 2 * DOWNWARD_TOLERANCE_MM, top)
-        log.warning("contact guard: the move to %s kept reaching the limit; holding at %s", target, here)
+        self.held_short += 1
+        held_short_log.report(target, here)
         return here
 
     def move_by(self, dx: float, dy: float, dz: float) -> None:
