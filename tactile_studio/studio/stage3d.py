@@ -16,8 +16,8 @@ everything is still it shows the true final pose at once.
 
 The default lights cast no shadows. Drawn in software, a page composites the 3D view by reading
 its pixels back, and the page's main thread waits for that frame to be drawn: with viser's
-shadows on, 500-830 ms per frame (median 498 ms; Chromium's trace, a 3 s hold with two busy
-processes on 2 cores), 205-254 ms without. A release of a jog button waits for that frame to end
+shadows on, a median of 498 ms per frame and up to 827 (Chromium's trace, a 3 s hold with two busy
+processes on 2 cores), without them 205 and up to 254. A release of a jog button waits for that frame to end
 (CI saw 1.3 s), and the shadows under a box on a plate show little.
 
 "Pause 3D view" (:meth:`Stage3D.add_pause_switch`) hides the scene and stops sending it
