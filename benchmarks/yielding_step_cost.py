@@ -5,10 +5,10 @@ stage alone, and the yielding gel's bed update (per physics step: it runs every 
 
 For each task and level the rig is reset and pressed 0.8 mm past first contact (``Rig.press``),
 then, with the stage held still, ``mj_step``, ``mj_collision`` and the world's every-10-steps
-bookkeeping (``SimWorld._after_steps(10)``: on the yielding level the bed's dashpots, field,
-pool of pairs and stiffness) are each timed ``--n`` times in a row, ``--repeats`` times; the
-medians are printed in microseconds, with the contact count, the constraint rows and the
-solver's iterations in that state. Timing a held state leaves out what a move adds (the
+bookkeeping (``SimWorld._after_steps(10)``: on the yielding level the bed's update, the field
+sampled, the dashpots, the tiles placed and their stiffness) are each timed ``--n`` times in a
+row, ``--repeats`` times; the medians are printed in microseconds, with the contact count, the
+constraint rows and the solver's iterations in that state. Timing a held state leaves out what a move adds (the
 carriage's servo and the objects in motion), so compare the levels as ratios, and take
 ``tactile-studio bench-rig`` for the control step's throughput.
 """

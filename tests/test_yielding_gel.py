@@ -122,15 +122,17 @@ def test_a_stick_cap_is_gripped_and_dragged():
 
 def test_a_ball_in_its_dimple_goes_further_than_a_pure_roller():
     """Between a moving rigid plate and a fixed bowl a ball rolls at half the plate's speed (the
-    bench level: 1.49 mm for a 3 mm drag); in the yielding gel's dimple the rim pushes it too
-    (1.59 mm; 1.63 pressed 1.2 mm, 1.70 in one fast 3 mm jog: docs/yielding-gel.md)."""
+    bench level: 1.49 mm for a 3 mm drag, however hard it is pressed). Sunk in the yielding gel's
+    dimple, the gel grips it around its flank too, nearer its centre than its top: it rolls on a
+    smaller radius there and goes further, the more so the deeper the dimple (0.5 mm: 1.54 mm;
+    1.2 mm: 1.82; docs/yielding-gel.md)."""
     with open_rig(f"sim:ball:{LEVEL}", seed=0) as rig:
-        stage, at = pressed(rig, "ball", 0.5, seed=1)
+        stage, at = pressed(rig, "ball", 1.2, seed=1)
         start = rig.ground_truth().object_pos_mm.copy()
         for _ in range(6):
             at = stage.move_to_holding_depth(at[0] + 0.5, at[1], at[2])
         moved = rig.ground_truth().object_pos_mm - start
-        assert 1.55 <= moved[0] <= 3.0, f"the ball moved {moved[0]:.2f} mm for the carriage's 3"
+        assert 1.65 <= moved[0] <= 3.0, f"the ball moved {moved[0]:.2f} mm for the carriage's 3"
         assert abs(moved[1]) < 0.3
 
 
@@ -145,19 +147,30 @@ def test_a_drag_loads_the_gel_sideways_so_the_imprint_shears():
 
 
 @pytest.mark.parametrize("task", ["ball", "stick", "die"])
-def test_the_pool_of_pairs_never_leaves_a_pressed_tile_without_one(task):
-    """The bed points a small pool of contact pairs at the tiles the object can reach before the
-    next update (gel_bed.py): through the paper's random exploration (lifts, presses, a stick
-    springing back from its stop, a die tipping) no tile is ever pressed without a pair, and
-    fewer than half the tiles have one at once. (Without the sideways reach, REACH_SIDEWAYS_MM,
-    the stick's springing back met tiles with no pair: 4 in 5 episodes.)"""
+def test_through_random_exploration_the_load_is_the_foundation_under_the_imprint(task):
+    """The bed places its tiles on the patch the object presses every 20 ms (gel_bed.py): through
+    the paper's random exploration (lifts, presses, a stick springing back from its stop, a die
+    tipping) every frame's load is K times the drawn imprint's integral within a factor of 4 (the
+    load relaxes up to 30 % and rings after a move; the median 0.67-0.93 by task), and where
+    nothing is drawn the gel carries no load. (The tile bed before 2026-12-25: the stick read up to
+    2.9x, and 1.2 N with nothing drawn, its cap's cylinder pressing tiles its drawn relief did not.)"""
     from tactile_studio.data.collect import CollectConfig, collect_episode, episode_rng
 
     with open_rig(f"sim:{task}:{LEVEL}", seed=0) as rig:
-        bed = rig.world.bed
-        most_live = 0
-        for i in range(3):
-            collect_episode(rig, CollectConfig(episodes=1), episode_rng(0, i))
-            most_live = max(most_live, int(bed.live.sum()))
-        assert bed.missed == 0, f"{bed.missed} updates found a pressed tile with no pair"
-        assert 0 < most_live < len(bed.ids) / 2, f"{most_live} of {len(bed.ids)} tiles had pairs at once"
+        grid = rig.sensor.grid
+        loads, imprints = [], []
+
+        def watch(step, frame, force):
+            loads.append(force)
+            imprints.append(K * float(rig.sensor.indentation_mm().sum()) * grid.mm_per_px**2)
+
+        for i in range(4):
+            collect_episode(rig, CollectConfig(episodes=1), episode_rng(0, i), watch=watch)
+    loads, imprints = np.array(loads), np.array(imprints)
+    pressed_frames = imprints > 0.3
+    ratio = loads[pressed_frames] / imprints[pressed_frames]
+    assert pressed_frames.sum() >= 20, f"only {pressed_frames.sum()} frames pressed"
+    assert 0.55 <= np.median(ratio) <= 1.15, f"median load / (K x imprint) {np.median(ratio):.2f}"
+    assert ratio.min() >= 0.25 and ratio.max() <= 2.0, f"load / (K x imprint) {ratio.min():.2f}-{ratio.max():.2f}"
+    free = imprints < 1e-6
+    assert np.all(loads[free] < 0.05), f"{loads[free].max():.2f} N with nothing drawn"

@@ -94,9 +94,9 @@ class GelBench:
     shear_modulus_mpa: float = 0.1
     thickness_mm: float = 2.0
     max_shear_mm: float = 1.0  # the surface cannot shear further than about half its thickness
-    # Whether the layer yields: an elastic foundation of K = E / h = 3 G / h (gel_bed.py) sampled
-    # by tiles (their pitch is the object's: SimTask.gel_tile_pitch_mm), instead of a rigid plate
-    # on the gel's spring. Off on the bench level until its datasets and bundled models are
+    # Whether the layer yields: an elastic foundation of K = E / h = 3 G / h (gel_bed.py), its load
+    # carried by a few tiles placed on the patch the object presses, instead of a rigid plate on
+    # the gel's spring. Off on the bench level until its datasets and bundled models are
     # collected and trained again on it; the ``yielding`` level switches it on.
     yields: bool = False
     # The backing's mount and load cell, in series with the layer: stiff enough that the layer

@@ -25,7 +25,7 @@ import numpy as np
 
 from tactile_studio.errors import ConfigError
 from tactile_studio.rig.sim.bench import GelBench
-from tactile_studio.rig.sim.gel_bed import YIELDING_IMPRATIO, TileBed, bed_xml, pool_size
+from tactile_studio.rig.sim.gel_bed import YIELDING_IMPRATIO, PatchBed, bed_xml
 from tactile_studio.rig.sim.tasks.base import STIFF_CONTACT, PixelGrid, SimTask
 
 MM = 1e-3  # metres per millimetre
@@ -64,11 +64,10 @@ class PhysicsConfig:
             raise ConfigError(f"PhysicsConfig.settle_s must be >= 0, got {self.settle_s!r}")
 
 
-def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float], gel: GelBench | None,
-               pool: int = 0) -> str:
-    """The world's MJCF. A yielding ``gel`` (``GelBench.yields``): a tile bed on the pad with a pool
-    of ``pool`` contact pairs, the pad's spring its stiff mount (gel_bed.py); else the pad itself is
-    the gel's surface, its spring the gel."""
+def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, float], gel: GelBench | None) -> str:
+    """The world's MJCF. A yielding ``gel`` (``GelBench.yields``): the bed's tiles on the pad, a
+    contact pair per tile and object geom, the pad's spring its stiff mount (gel_bed.py); else the
+    pad itself is the gel's surface, its spring the gel."""
     pad_mass = cfg.pad_mass_kg
     k = cfg.gel_stiffness_n_per_mm * 1000.0
     pad_z, tiles, park, pairs, impratio = 0.002, "", "", "", 10
@@ -76,9 +75,8 @@ def _world_xml(task: SimTask, cfg: PhysicsConfig, pad_half_mm: tuple[float, floa
         pad_mass, k = gel.mount_mass_kg, gel.mount_stiffness_n_per_mm * 1000.0
         impratio = YIELDING_IMPRATIO
         pad_z = gel.thickness_mm * MM + 0.002  # the backing, behind the layer
-        tiles, park, pairs = bed_xml(gel, pad_half_mm, task.gel_tile_pitch_mm, pool,
-                                     task.gel_friction or (cfg.gel_friction, 0.005, 0.0001), task.gel_condim,
-                                     cfg.timestep_s)
+        tiles, park, pairs = bed_xml(gel, task.gel_geoms, task.gel_friction or (cfg.gel_friction, 0.005, 0.0001),
+                                     task.gel_condim, cfg.timestep_s)
     damping = 2.0 * cfg.gel_damping_ratio * math.sqrt(k * pad_mass)
     kv = 2.0 * math.sqrt(cfg.carriage_kp_n_per_m * cfg.carriage_mass_kg)
     hx, hy = (v * MM for v in pad_half_mm)
@@ -155,8 +153,8 @@ class SimWorld:
             pad_half_mm: half the gel's size in x and y; the simulated rig makes it the
                 camera's field of view, so every contact is seen.
             gel: the bench level's viscoelastic gel (a standard linear solid: part of the
-                stiffness relaxes; where it ``yields``, a bed of tiles on a stiff mount that
-                relax each, gel_bed.py); None: a purely elastic gel (the ideal level).
+                stiffness relaxes; where it ``yields``, an elastic foundation on a stiff mount,
+                relaxing point by point, gel_bed.py); None: a purely elastic gel (the ideal level).
             history_s: keep this many seconds of past states for :meth:`snapshot_at` (a
                 camera's latency); 0: none.
             hold_dwell_s: after a move is halted, the physics runs on this long with the
@@ -164,18 +162,13 @@ class SimWorld:
         """
         self.task = task
         self.config = config or PhysicsConfig()
-        self.bed: TileBed | None = None
+        self.bed: PatchBed | None = None
         pad_gel = gel  # the gel whose relaxation acts on the pad's spring
-        if gel is not None and gel.yields:  # one contact per tile: its force is the foundation's, K x area x depth
-            probe = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))  # its geoms' sizes
-            radii_mm = [float(probe.geom_rbound[probe.geom(name).id]) / MM for name in task.gel_geoms]
-            pool = pool_size(pad_half_mm, task.gel_tile_pitch_mm, radii_mm)
-            self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel, pool))
+        self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
+        if gel is not None and gel.yields:  # one contact per tile: the foundation's load, K x area x depth
             self.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD
-            self.bed = TileBed(self.model, gel, pad_half_mm, task.gel_tile_pitch_mm, task.object_body, task.gel_geoms)
-            pad_gel = None  # the tiles relax; the pad's spring is the stiff mount
-        else:
-            self.model = mujoco.MjModel.from_xml_string(_world_xml(task, self.config, pad_half_mm, gel))
+            self.bed = PatchBed(self.model, gel, pad_half_mm, task.object_body, task.gel_geoms)
+            pad_gel = None  # the gel relaxes in the bed; the pad's spring is the stiff mount
         self.data = mujoco.MjData(self.model)
         self.lock = threading.RLock()
         jnt = self.model.joint

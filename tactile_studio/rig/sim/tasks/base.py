@@ -78,12 +78,9 @@ class SimTask(ABC):
     option_xml: str = ""  # extra attributes of MJCF <option>
     table_contact_xml: str = STIFF_CONTACT  # the table geom's contact attributes besides friction
     # The friction (slide, torsion, roll) and condim of the object's contacts with a yielding gel
-    # (its tile bed pairs each tile with the object's geoms explicitly); None: the pad's friction.
+    # (its bed pairs each tile with the object's geoms explicitly); None: the pad's friction.
     gel_friction: tuple[float, float, float] | None = None
     gel_condim: int = 3
-    # A yielding gel's tiles: a third or less of the object's contact across (a ball's 4 mm, a
-    # stick's bumps); a die's faces, 9.5 mm a side, take 3 mm (half the contacts to collide).
-    gel_tile_pitch_mm: float = 2.0
     start_mm: tuple[float, float, float]  # a safe pose just above the object
     limits: Limits
 

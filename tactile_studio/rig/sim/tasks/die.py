@@ -65,7 +65,6 @@ class DieTask(SimTask):
     reset_yaw_deg = 10.0
     reset_shift_mm = 1.0
     table_friction = 0.9
-    gel_tile_pitch_mm = 3.0
     start_mm = (0.0, 0.0, 16.0)
     limits = Limits(x_mm=(-14.0, 14.0), y_mm=(-14.0, 14.0), z_mm=(11.5, 40.0))
 

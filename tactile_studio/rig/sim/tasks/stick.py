@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -190,7 +191,33 @@ class StickTask(SimTask):
         d2 = (u - centres[nearest, 0]) ** 2 + (v - centres[nearest, 1]) ** 2
         return np.maximum(out, np.sqrt(np.maximum(r * r - d2, 0.0)) - r)
 
+    RELIEF_TABLE_MM = 0.05  # the bed field's relief table spacing (the ridges' pitch is 0.8 mm, the bumps 1.2 mm across)
+
+    def _relief_table(self) -> np.ndarray:
+        """The cap's relief sampled once over its disc every ``RELIEF_TABLE_MM`` (float32, rows with v)."""
+        if getattr(self, "_relief", None) is None:
+            n = int(math.ceil(self.cap_radius_mm / self.RELIEF_TABLE_MM)) + 2
+            axis = (np.arange(2 * n + 1) - n) * self.RELIEF_TABLE_MM
+            self._relief_origin = float(axis[0])
+            self._relief = self.cap_relief_mm(axis[None, :], axis[:, None]).astype(np.float32)
+        return self._relief
+
+    def bed_field_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
+        """:meth:`indentation_mm` with the relief read from a table (bilinear: within 0.02 mm of
+        the drawn one): the yielding gel's bed samples it every update, the optics every frame."""
+        return self._indentation(qpos, carriage_mm, grid, self._relief_from_table)
+
+    def _relief_from_table(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        table = self._relief_table()
+        step = self.RELIEF_TABLE_MM
+        map_x = ((u - self._relief_origin) / step).astype(np.float32)
+        map_y = ((v - self._relief_origin) / step).astype(np.float32)
+        return cv2.remap(table, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
     def indentation_mm(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid) -> np.ndarray:
+        return self._indentation(qpos, carriage_mm, grid, self.cap_relief_mm)
+
+    def _indentation(self, qpos: np.ndarray, carriage_mm: np.ndarray, grid: PixelGrid, relief) -> np.ndarray:
         out = np.zeros(grid.shape, np.float32)
         rot = self._rotation(qpos)
         top, _ = self.object_pose(qpos)
@@ -210,7 +237,7 @@ class StickTask(SimTask):
         u = inv[0, 0] * dx + inv[0, 1] * dy
         v = inv[1, 0] * dx + inv[1, 1] * dy
         plane_z = center[2] + rot[2, 0] * u + rot[2, 1] * v
-        surface = plane_z + self.cap_relief_mm(u, v) * rot[2, 2]
+        surface = plane_z + relief(u, v) * rot[2, 2]
         surface[np.hypot(u, v) > self.cap_radius_mm] = 0.0
         out[rows, cols] = np.maximum(surface, 0.0)
         return out
