@@ -8,7 +8,8 @@ collected on each, the levels taking turns episode by episode, so that a shared 
 falls on both alike. It prints the median process CPU time per episode and their ratio. Unlike
 ``tactile-studio bench-rig`` (unguarded moves, a render per step), this is what ``tactile-studio
 collect`` does per episode: guarded moves, whose sub-steps call the physics' bookkeeping every
-step or two, presses to contact, lifts and the images.
+step or two, presses to contact, lifts and the images. OpenCV runs single-threaded here, as in
+``bench-rig``: its thread pool's idle spinning would count as this process's CPU.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import sys
 import time
 
+import cv2
 import numpy as np
 
 from tactile_studio.data.collect import CollectConfig, collect_episode, episode_rng
@@ -30,6 +32,7 @@ LEVELS = ("bench", "yielding")
 
 def measure(task: str, episodes: int) -> dict[str, float]:
     """Median CPU seconds per episode of ``task`` on each of :data:`LEVELS`."""
+    cv2.setNumThreads(1)
     rigs = {level: open_rig(sim_spec(task, level), seed=0) for level in LEVELS}
     cpu: dict[str, list[float]] = {level: [] for level in LEVELS}
     try:

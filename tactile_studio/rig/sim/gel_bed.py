@@ -59,8 +59,11 @@ MM = 1e-3
 # - Below, the regulariser R may not exceed PAD_REGULARISER_RATIO x the pad's inverse mass, so
 #   the impedance is never below A / (A + that): more, and many contacts on one light free body
 #   each push as an explicit penalty, their sum unstable at the step (a 1.4 g ball under 6-20
-#   tiles was driven 0.4 mm into its bowl in one step). A tile softer than the fastest time
-#   constant allows at that impedance takes a slower time constant instead.
+#   tiles was driven 0.4 mm into its bowl in one step; at 180, the nine tiles' regulariser together
+#   at 20, the stick's cap went unstable). Nine tiles in parallel are stiffer against the pad than
+#   one: a ball braced by its bowl reads up to 1-1.4 N above the foundation for about 10 ms of a
+#   press step (docs/yielding-gel.md). A tile softer than the fastest time constant allows at that
+#   impedance takes a slower time constant instead.
 # - Above, MAX_IMPEDANCE, short of a hard contact.
 # Why not a fixed d near 1 with the time constant following the stiffness (the bed until
 # 2026-12-21): then R is far below the pad's inverse mass, the contact holds the pad to its
