@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tactile_studio.bench.table1 import BenchConfig, run_bench, run_task
+from tactile_studio.bench.table1 import BenchConfig, _percentile, run_bench, run_task
 from tactile_studio.cli import main
 from tactile_studio.control.cem import CEMConfig
 from tactile_studio.control.episode import RunConfig
@@ -272,3 +272,14 @@ def test_bench_model_times_both_planners_with_each_bundled_model(capsys, monkeyp
     out = capsys.readouterr().out
     assert "stick  mpc_plus" in out and "stick: mpc_plus / mpc median replan time" in out
     assert main(["bench-model", "--planners", "--replans", "0"]) == 2
+
+
+def test_a_percentile_over_runs_that_never_saw_the_goal_is_na_without_a_numpy_warning():
+    """A run with no final distance (None: it ended out of contact) counts as infinitely far; a
+    percentile that falls among them is n/a, and computing it prints no RuntimeWarning."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _percentile([0.5, None, None, None], 90) is None
+        assert _percentile([0.5, 1.0, 2.0, None], 50) == 1.5

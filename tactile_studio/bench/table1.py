@@ -203,7 +203,8 @@ def _percentile(values: list[float | None], q: float) -> float | None:
     v = np.array([math.inf if x is None else x for x in values], dtype=float)
     if not v.size:
         return None
-    p = float(np.percentile(v, q))
+    with np.errstate(invalid="ignore"):  # runs that never saw the goal are inf: inf - inf on the way
+        p = float(np.percentile(v, q))
     return p if math.isfinite(p) else None
 
 
