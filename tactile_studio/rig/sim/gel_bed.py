@@ -280,6 +280,8 @@ class PatchBed:
 
     def _refresh(self, model: mujoco.MjModel, data: mujoco.MjData,
                  indent_mm: Callable[[PixelGrid, float], np.ndarray], dt_s: float) -> None:
+        """One update over ``dt_s``: the dashpots, the patch (pressed, or else within
+        ``APPROACH_MM``) and the tiles on it; the pairs parked where nothing is near."""
         f = self.gel.relaxed_fraction
         e_free = math.exp(-dt_s * (1.0 - f) / self.gel.relaxation_s)
         if f > 0 and dt_s > 0:
