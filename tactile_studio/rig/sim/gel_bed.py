@@ -175,7 +175,7 @@ class PatchBed:
         self._index[self.ids] = np.arange(len(self.ids))
         self._rest_z = float(model.geom_pos[self.ids[0], 2])
         self._geoms = np.array([model.geom(n).id for n in object_geoms])
-        self._radius_mm = np.array([_reach_radius_mm(model, g) for g in self._geoms])  # (G,)
+        self._radius_mm = [_reach_radius_mm(model, g) for g in self._geoms]  # (G,)
         self._park = model.geom(PARK_GEOM).id
         self._pair_tile = np.repeat(np.arange(len(self.ids)), len(self._geoms))  # pairs are tile-major
         self._pair_geom = np.tile(self._geoms, len(self.ids))
@@ -185,7 +185,6 @@ class PatchBed:
                               y_mm=hy - (np.arange(ny) + 0.5) * 2 * hy / ny)
         self._sample_area_mm2 = (2 * hx / nx) * (2 * hy / ny)
         self._grid_first_mm = float(self.grid.x_mm[0]), float(self.grid.y_mm[0])
-        self._radius_list = self._radius_mm.tolist()
         self._pad = model.body("pad").id
         self.modulus = gel.foundation_modulus_n_mm3
         self.dashpot_mm = np.zeros(self.grid.shape)  # the gel's dashpots, per sample (rows with -y)
@@ -207,14 +206,13 @@ class PatchBed:
         """The pair's inverse mass ``A`` as MuJoCo's regulariser sees it (the touching body's and
         the pad's ``body_invweight0``), and the least impedance it may take (see
         ``PAD_REGULARISER_RATIO``)."""
-        pad = model.body("pad").id
-        body = model.body(object_body).id
-        self._inv_mass = float(model.body_invweight0[body, 0] + model.body_invweight0[pad, 0])
-        self.min_impedance = self._inv_mass / (self._inv_mass + PAD_REGULARISER_RATIO * model.body_invweight0[pad, 0])
+        pad_inv_mass = float(model.body_invweight0[self._pad, 0])
+        self._inv_mass = float(model.body_invweight0[model.body(object_body).id, 0]) + pad_inv_mass
+        self.min_impedance = self._inv_mass / (self._inv_mass + PAD_REGULARISER_RATIO * pad_inv_mass)
 
     def reset(self, model: mujoco.MjModel) -> None:
         self.dashpot_mm[:] = 0.0
-        self._pending_s, self._last_near, self._updates, self._far = 0.0, None, 0, True
+        self._pending_s, self._last_near, self._updates, self._far, self._touch_seen = 0.0, None, 0, True, False
         self._park_all(model)
 
     def _park_all(self, model: mujoco.MjModel) -> None:
@@ -245,7 +243,7 @@ class PatchBed:
         rel = (data.geom_xpos[self._geoms] - data.xpos[self._pad]) / MM  # (G, 3) on the pad
         x0 = y0 = math.inf
         x1 = y1 = -math.inf
-        for (x, y, z), r in zip(rel.tolist(), self._radius_list, strict=True):
+        for (x, y, z), r in zip(rel.tolist(), self._radius_mm, strict=True):
             if z + r >= -APPROACH_MM:  # the object is below the surface (z < 0)
                 x0, y0, x1, y1 = min(x0, x - r), min(y0, y - r), max(x1, x + r), max(y1, y + r)
         if x0 == math.inf:
@@ -368,13 +366,7 @@ class PatchBed:
               for x, y in points]
         self.tile_mm[:] = points
         self.tile_recess_mm[:] = [recess[r, c] for r, c in at]
-        pos = model.geom_pos[self._tiles]
-        pos[:, :2] = self.tile_mm * MM
-        pos[:, 2] = self._rest_z + self.tile_recess_mm * MM
-        model.geom_pos[self._tiles] = pos
-        if self.parked:
-            model.pair_geom2[:] = self._pair_geom
-            self.parked = False
+        self._put_tiles(model)
         area = n * dA
         k_total = self.modulus * area
         if self.approaching:
@@ -387,38 +379,39 @@ class PatchBed:
         self.stiffness_n_per_mm[:] = WEIGHTS * k_total
         self._set_stiffness(model)
 
+    def _put_tiles(self, model: mujoco.MjModel) -> None:
+        """Move the tile geoms to :attr:`tile_mm`, each on its receded surface, and point the pairs at the object."""
+        pos = model.geom_pos[self._tiles]
+        pos[:, :2] = self.tile_mm * MM
+        pos[:, 2] = self._rest_z + self.tile_recess_mm * MM
+        model.geom_pos[self._tiles] = pos
+        model.pair_geom2[:] = self._pair_geom
+        self.parked = False
+
     def _tile_depths_mm(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """(Q,) how far the object's contact geoms are inside each tile where it now is, mm."""
         data.geom_xpos[self._tiles] = data.xpos[self._pad] + model.geom_pos[self._tiles]  # the pad only translates
-        reach = APPROACH_MM * MM
-        if len(self._geoms) == 1:
-            g = int(self._geoms[0])
-            depth = [-mujoco.mj_geomDistance(model, data, tile, g, reach, None) / MM for tile in self._tile_list]
-        else:
-            depth = [-min(mujoco.mj_geomDistance(model, data, tile, g, reach, None) for g in self._geoms) / MM
-                     for tile in self._tile_list]
+        reach, geoms = APPROACH_MM * MM, self._geoms.tolist()
+        depth = [-min(mujoco.mj_geomDistance(model, data, tile, g, reach, None) for g in geoms) / MM
+                 for tile in self._tile_list]
         return np.maximum(depth, 0.0)
 
     def save_state(self, model: mujoco.MjModel) -> tuple:
         return (self.dashpot_mm.copy(), self.tile_mm.copy(), self.tile_recess_mm.copy(), self.stiffness_n_per_mm.copy(),
-                self.parked, self.approaching, self._far, self._pending_s, self._last_near, self._updates)
+                self.parked, self.approaching, self._far, self._touch_seen, self._pending_s, self._last_near, self._updates)
 
     def load_state(self, model: mujoco.MjModel, state: tuple) -> None:
-        dashpot_mm, tile_mm, recess, stiffness, parked, approaching, far, pending_s, last_near, updates = state
+        dashpot_mm, tile_mm, recess, stiffness, parked, approaching, far, touch_seen, pending_s, last_near, updates = state
         self.dashpot_mm[:] = dashpot_mm
         self.tile_mm[:] = tile_mm
         self.tile_recess_mm[:] = recess
         self.stiffness_n_per_mm[:] = stiffness
-        self._pending_s, self._last_near, self._updates, self._far = pending_s, last_near, updates, far
-        pos = model.geom_pos[self._tiles]
-        pos[:, :2] = tile_mm * MM
-        pos[:, 2] = self._rest_z + recess * MM
-        model.geom_pos[self._tiles] = pos
+        self._pending_s, self._last_near, self._updates, self._far, self._touch_seen = (
+            pending_s, last_near, updates, far, touch_seen)
         if parked:
             self._park_all(model)
         else:
-            model.pair_geom2[:] = self._pair_geom
-            self.parked = False
+            self._put_tiles(model)
             self._set_stiffness(model)
         self.approaching = approaching
 
