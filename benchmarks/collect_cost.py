@@ -1,5 +1,6 @@
 """What a collection episode costs on each level: CPU seconds per episode of the datasets' random
-exploration (``collect_episode``, the contact guard on every move), bench against yielding.
+exploration (``collect_episode``, the contact guard on every move), the bench level (its gel
+yields) against the plate level (a rigid plate).
 
     python benchmarks/collect_cost.py [--task all] [--episodes 6]
 
@@ -27,7 +28,7 @@ from tactile_studio.provenance import describe
 from tactile_studio.rig import open_rig, sim_spec
 
 TASKS = ("ball", "stick", "die")
-LEVELS = ("bench", "yielding")
+LEVELS = ("plate", "bench")
 
 
 def measure(task: str, episodes: int) -> dict[str, float]:
@@ -53,10 +54,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--episodes", type=int, default=6)
     args = p.parse_args(argv)
     print(f"measured with {describe()}; load average {os.getloadavg()[0]:.1f} at the start")
-    print(f"{'task':6} {'bench s/ep':>10} {'yielding s/ep':>13} {'yielding/bench':>14}")
+    print(f"{'task':6} {'plate s/ep':>10} {'bench s/ep':>10} {'bench/plate':>11}")
     for task in TASKS if args.task == "all" else (args.task,):
         s = measure(task, args.episodes)
-        print(f"{task:6} {s['bench']:10.2f} {s['yielding']:13.2f} {s['yielding'] / s['bench']:14.2f}", flush=True)
+        print(f"{task:6} {s['plate']:10.2f} {s['bench']:10.2f} {s['bench'] / s['plate']:11.2f}", flush=True)
     print(f"median CPU per episode over {args.episodes} episodes; load average {os.getloadavg()[0]:.1f} at the end")
     return 0
 

@@ -12,7 +12,7 @@ its mount.
 
 Usage (from the repository root)::
 
-    python benchmarks/press_overshoot.py [--level yielding] [--task stick die ball]
+    python benchmarks/press_overshoot.py [--level bench] [--task stick die ball]
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def press(task: str, level: str, seed: int) -> list[tuple[float, float, float, f
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--level", default="yielding", choices=LEVELS)
+    ap.add_argument("--level", default="bench", choices=LEVELS)
     ap.add_argument("--task", nargs="+", default=["stick", "die", "ball"])
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)

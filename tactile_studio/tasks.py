@@ -59,9 +59,9 @@ class TaskSpec:
         horizon: the planner's horizon, in steps (the authors' H x action repeat 3).
         metric: ``"l2"`` (median final centroid distance, mm) or ``"face"`` (the goal face on top).
         paper: the paper's Table 1 for this task: ``{"mpc": ..., "centroid": ...}`` (mm or success).
-        centroid: the baseline's tuning per simulator level (``bench``, ``ideal``, ``yielding``).
+        centroid: the baseline's tuning per simulator level (``bench``, ``ideal``, ``plate``).
         goal_repositions: per level, how many lift-reposition-press cycles a benchmark goal may
-            take (the stick on the bench and the yielding levels: a deflection in a new direction
+            take (the stick on the bench and the plate levels: a deflection in a new direction
             needs a lift).
         action_z_mm: the +- bound of one action in z, mm, in data collection and in every run:
             the paper's 6 mm where the task needs a lift (the stick, whose deflection in a new
@@ -105,21 +105,21 @@ TASKS: dict[str, TaskSpec] = {spec.name: spec for spec in (
     TaskSpec(
         name="ball", label="ball: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 2.10, "centroid": 2.97},
-        centroid={"ideal": CentroidTuning(-1, 0.5, -1.0), "bench": CentroidTuning(-1, 0.5, -1.0),
-                  "yielding": CentroidTuning(-1, 0.5, -1.5)},
+        centroid={"ideal": CentroidTuning(-1, 0.5, -1.0), "bench": CentroidTuning(-1, 0.5, -1.5),
+                  "plate": CentroidTuning(-1, 0.5, -1.0)},
         view=ViewLook("ball", (200, 205, 215)), recipe=TrainRecipe("sharp", 2500, 1000)),
     TaskSpec(
         name="stick", label="analog stick: median L2 [mm]", episode_actions=15, context=2, sequence=15, horizon=15,
         metric="l2", paper={"mpc": 5.31, "centroid": 8.86},
         centroid={"ideal": CentroidTuning(-1, 0.5, -0.5), "bench": CentroidTuning(-1, 0.5, -0.25),
-                  "yielding": CentroidTuning(-1, 0.5, -0.25)},
-        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1), "yielding": (0, 1)},
+                  "plate": CentroidTuning(-1, 0.5, -0.25)},
+        view=ViewLook("stick", (60, 60, 66)), goal_repositions={"bench": (0, 1), "plate": (0, 1)},
         action_z_mm=6.0, ceiling_mm=2.0),
     TaskSpec(
         name="die", label="die: success", episode_actions=18, context=3, sequence=18, horizon=18,
         metric="face", paper={"mpc": 0.866, "centroid": 0.466},
-        centroid={"ideal": CentroidTuning(-1, 0.5, -0.25), "bench": CentroidTuning(-1, 2.0, -0.25),
-                  "yielding": CentroidTuning(-1, 0.5, -0.25)},
+        centroid={"ideal": CentroidTuning(-1, 0.5, -0.25), "bench": CentroidTuning(-1, 0.5, -0.25),
+                  "plate": CentroidTuning(-1, 2.0, -0.25)},
         view=ViewLook("die", (235, 235, 225)), recipe=TrainRecipe("fast", 2500, 1000),
         action_z_mm=6.0, ceiling_mm=2.0),
 )}

@@ -2,23 +2,30 @@
 rounding passes and a real change fails (tests/test_pins.py).
 
 What is pinned (tests/golden/pins.json, with the versions and the CPU flags it was recorded
-with, :mod:`tactile_studio.provenance`):
+with, :mod:`tactile_studio.provenance`; a probe recorded on its own later says its date and CPU in
+``recorded_apart``):
 
 - ``ideal``: the ideal level's first two collection episodes per task (:data:`IN_CONTACT`),
   bit for bit (a sha256 over every array). This holds only for the same MuJoCo, NumPy and
   OpenCV on the same instruction set (a new MuJoCo release moved it), so it is checked only
   there and skipped, naming what differs, elsewhere.
-- ``rig``: the physics at both levels, from the paper's random exploration held in contact
-  (collection episodes, seed 0, with :data:`IN_CONTACT`'s z moves). The ball and the stick:
-  the object's path step by step (the ball's position in mm, its RMS distance from the pin over 8 episodes of 15 steps; the stick's
-  deflection in degrees at every step of 4 episodes) within a tolerance: perturbations of
-  a thousand ulps at every physics step move the ball 0.017 mm RMS (0.05 mm at worst) and
+- ``rig``: the physics at each level, from the paper's random exploration held in contact
+  (collection episodes, seed 0, with :data:`IN_CONTACT`'s z moves).
+  On the ``plate`` and ``ideal`` levels, the ball and the stick: the object's path step by step
+  (the ball's position in mm, its RMS distance from the pin over 8 episodes of 15 steps; the
+  stick's deflection in degrees at every step of 4 episodes) within a tolerance: perturbations
+  of a thousand ulps at every physics step move the ball 0.017 mm RMS (0.05 mm at worst) and
   the stick not at all. The die is chaotic: a 1e-15 relative perturbation moves it 0.05-0.8 mm
   within the first move and up to 20 mm by the end (stick-slip on the mat, tips), so no
   horizon keeps its path; it is pinned by statistics over 20 episodes (how many turned a
   face, the median distance it slid and travelled).
-- ``bench``: the benchmark's outcomes for the paper's centroid baseline on the bench level, 12
-  episodes per task: the ball's and the stick's mean final centroid distance (the fixed-step
+  On the ``bench`` level (its gel yields) no path holds: under the same noise the ball's moved
+  4-49 tolerances and the stick's 86 (a cap gripped at its stop slips or does not, and swings to
+  the other stop; docs/yielding-gel.md). Each task is pinned by statistics over
+  :data:`STAT_EPISODES` episodes instead (:func:`stat_probe`): the ball's mean travel per action,
+  the stick's median peak deflection, the die's mean number of faces turned up and its mean path.
+- ``bench``: the benchmark's outcomes for the paper's centroid baseline on the plate level (the
+  bench level's until 2026-12-25; the pipeline is the same on every level), 12 episodes per task: the ball's and the stick's mean final centroid distance (the fixed-step
   servo ends anywhere within about half its step of the goal, so one episode's final distance
   moves by up to 0.13 mm under the same perturbations and the median by up to 26 %: neither
   is pinned), and on the die the number of successes and of runs that turned the die. This
@@ -34,7 +41,8 @@ rounding difference does not matter, only that the trajectories part), and narro
 (tests/test_pins.py runs both). ``record`` measures the noise spread again and refuses to
 write pins whose noise would use more than half a tolerance.
 
-    python -m tests.pins record     # after a deliberate upgrade (constraints.txt): re-record
+    python -m tests.pins record             # after a deliberate upgrade (constraints.txt): re-record
+    python -m tests.pins record rig:die:bench   # only these probes (kind:key), the others kept
 """
 
 from __future__ import annotations
@@ -48,13 +56,17 @@ from pathlib import Path
 
 import numpy as np
 
-from tactile_studio.provenance import environment
+from tactile_studio.provenance import describe, differences, environment
 
 PINS = Path(__file__).parent / "golden" / "pins.json"
 TASKS = ("ball", "stick", "die")
-LEVELS = ("bench", "ideal")
+LEVELS = ("bench", "plate", "ideal")
+PATH_LEVELS = ("plate", "ideal")  # pinned by paths (the die by statistics); the bench level by statistics
 RIG_EPISODES = {"ball": 8, "stick": 4, "die": 20}
+# The bench level's statistics: each over this many episodes (the die's chaotic counts need more).
+STAT_EPISODES = {"ball": 24, "stick": 24, "die": 48}
 BENCH_EPISODES = 12
+BENCH_LEVEL = "plate"  # the benchmark's pins' level
 # The physics probes explore in contact: z moves of +-0.5 mm, never above first contact. The
 # datasets' protocol lifts off (the stick's and the die's +-6 mm, the ball's 0.5 mm ceiling),
 # and what a lift releases is chaotic under float noise: a released ball's roll back in the
@@ -76,6 +88,20 @@ TOLERANCE = {
     "die_turned": (4, "abs"),
     "die_median_slide_mm": (3.0, "abs"),  # float noise: 1.2 mm; the gel's friction 0.8 -> 0.6: -6.3 mm
     "die_median_path_mm": (0.2, "rel"),  # float noise: 10 %; the mat's friction 0.6 -> 0.7: -31 %
+    # The bench level (its gel yields), over STAT_EPISODES (measured 2026-12-25, four realisations of
+    # the noise against the base; each change of 20 % through BenchEffects):
+    # the ball's mean xy travel per action: noise 1.1 %; the gel's modulus 0.1 -> 0.12 MPa: -6.0 %,
+    # its rolling friction +20 %: -3.2 %, its sliding friction -20 %: -0.3 %.
+    "ball_mean_step_mm": (0.03, "rel"),
+    # the stick's median over episodes of its largest deflection: noise 0.2 %; the cap's friction
+    # 1.2 -> 1.0: -2.3 %; the gel's modulus +20 %: -0.3 % (the cap is at its stop 72 % of the steps).
+    "stick_median_peak_deg": (0.01, "rel"),
+    # the die (48 episodes; every one turns a face): faces turned up per episode, 4.69 on average:
+    # noise 3.1 %, its mat's friction +20 % -5.8 %; its path, 32.7 mm: noise 5.0 %, the gel's modulus
+    # +20 % -3.9 %. No 20 % change moves them past twice the noise (the die is that chaotic); the
+    # plate's gel instead of the yielding one does (tests/test_pins.py).
+    "die_mean_faces": (0.07, "rel"),
+    "die_mean_path_mm": (0.12, "rel"),
     "bench_mean_l2_mm": (0.15, "rel"),  # float noise: <= 2.4 %; the centroid step x0.8: +46-72 %
     "bench_successes": (2, "abs"),
     "bench_turned": (3, "abs"),
@@ -133,6 +159,8 @@ def ideal_digests(task: str) -> list[str]:
 
 def rig_probe(task: str, level: str, effects=None) -> dict:
     """What :data:`TOLERANCE` compares of the physics (module docstring)."""
+    if level not in PATH_LEVELS:
+        return stat_probe(task, level, effects)
     episodes = _episodes(task, level, RIG_EPISODES[task], effects)
     if task == "ball":
         return {"ball_path_mm": [e.optional["truth_object_pos"].round(5).tolist() for e in episodes]}
@@ -146,17 +174,31 @@ def rig_probe(task: str, level: str, effects=None) -> dict:
                                                          for p in pos])), 4)}
 
 
+def stat_probe(task: str, level: str = "bench", effects=None) -> dict:
+    """The bench level's physics as statistics over :data:`STAT_EPISODES` episodes (module docstring)."""
+    episodes = _episodes(task, level, STAT_EPISODES[task], effects)
+    if task == "ball":
+        xy = np.stack([e.optional["truth_object_pos"][:, :2].astype(float) for e in episodes])
+        return {"ball_mean_step_mm": round(float(np.linalg.norm(np.diff(xy, axis=1), axis=2).mean()), 5)}
+    if task == "stick":
+        peak = [np.linalg.norm(e.optional["truth_stick_deg"].astype(float), axis=1).max() for e in episodes]
+        return {"stick_median_peak_deg": round(float(np.median(peak)), 5)}
+    xy = [e.optional["truth_object_pos"][:, :2].astype(float) for e in episodes]
+    return {"die_mean_faces": round(float(np.mean([len(set(e.optional["truth_die_face"].tolist())) for e in episodes])), 5),
+            "die_mean_path_mm": round(float(np.mean([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in xy])), 4)}
+
+
 def bench_probe(task: str, effects=None, centroid_scale: float = 1.0) -> dict:
-    """The centroid baseline's outcomes on :data:`BENCH_EPISODES` benchmark episodes (bench level);
+    """The centroid baseline's outcomes on :data:`BENCH_EPISODES` benchmark episodes (plate level);
     ``effects``: other physics, ``centroid_scale``: the tuned step scaled (for the tests)."""
     from tactile_studio.bench.table1 import BenchConfig
     from tactile_studio.bench.trials import run_trial
     from tactile_studio.control.registry import centroid_config
 
-    tuned = centroid_config("centroid", task, "bench")
-    cfg = BenchConfig(task=task, level="bench", episodes=BENCH_EPISODES, seed=0, controllers=("centroid",),
+    tuned = centroid_config("centroid", task, BENCH_LEVEL)
+    cfg = BenchConfig(task=task, level=BENCH_LEVEL, episodes=BENCH_EPISODES, seed=0, controllers=("centroid",),
                       save_runs=False, centroid_step_mm=tuned.sign * tuned.step_mm * centroid_scale)
-    with _open(task, "bench", effects) as rig:
+    with _open(task, BENCH_LEVEL, effects) as rig:
         start_face = rig.ground_truth().die_top_face  # every reset starts the die on this face
         entries = [run_trial(rig, cfg, None, i, None).entries["centroid"] for i in range(BENCH_EPISODES)]
     l2 = np.array([np.inf if e["l2_mm"] is None else e["l2_mm"] for e in entries])
@@ -220,12 +262,28 @@ def load() -> dict:
 
 
 # ----------------------------------------------------------------------------- recording
-def record(noise_seeds: int = 3) -> dict:
-    """Measure every pin and its float-noise spread; refuse if noise uses over half a tolerance."""
-    pins = {"recorded": dt.date.today().isoformat(), "environment": environment(),
-            "ideal": {t: ideal_digests(t) for t in TASKS}, "rig": {}, "bench": {}, "noise_use": {}}
+def record(noise_seeds: int = 3, only: tuple[str, ...] = (), old: dict | None = None) -> dict:
+    """Measure every pin (``only``: these probes, ``kind:key``, the rest kept from ``old``) and its
+    float-noise spread; refuse if noise uses over half a tolerance."""
     probes = [("rig", f"{t}:{lv}", lambda t=t, lv=lv: rig_probe(t, lv)) for t in TASKS for lv in LEVELS]
     probes += [("bench", t, lambda t=t: bench_probe(t)) for t in TASKS]
+    if only:
+        unknown = set(only) - {f"{kind}:{key}" for kind, key, _ in probes}
+        if unknown:
+            raise SystemExit(f"no such probe: {', '.join(sorted(unknown))}; probes are kind:key, e.g. rig:die:bench or bench:ball")
+        # The tolerant pins hold on any instruction set, not across versions (a MuJoCo release moves them).
+        moved = [] if old is None else [d for d in differences(old["environment"], environment())
+                                        if not d.startswith("SIMD flags")]
+        if old is None or moved:
+            raise SystemExit("recording some probes keeps the others, so it needs pins recorded with these very "
+                             f"versions ({'; '.join(moved) or 'no pins yet'}); record them all instead")
+        pins = json.loads(json.dumps(old))
+        probes = [p for p in probes if f"{p[0]}:{p[1]}" in only]
+        for kind, key, _ in probes:  # what each was recorded on, where not the file's environment
+            pins.setdefault("recorded_apart", {})[f"{kind}:{key}"] = f"{dt.date.today().isoformat()}: {describe()}"
+    else:
+        pins = {"recorded": dt.date.today().isoformat(), "environment": environment(),
+                "ideal": {t: ideal_digests(t) for t in TASKS}, "rig": {}, "bench": {}, "noise_use": {}}
     worst = []
     for kind, key, probe in probes:
         base = probe()
@@ -247,11 +305,11 @@ def record(noise_seeds: int = 3) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    if argv != ["record"]:
+    if not argv or argv[0] != "record":
         print(__doc__)
         return 2
     old = load() if PINS.exists() else None
-    pins = record()
+    pins = record(only=tuple(argv[1:]), old=old)
     if old is not None:
         for kind in ("rig", "bench"):
             for key, values in pins[kind].items():

@@ -67,7 +67,7 @@ def test_fixed_step_has_the_same_length_far_and_near_and_stops_in_the_deadband()
 
 
 def test_config_modes_and_task_constants():
-    for level in ("ideal", "bench"):
+    for level in ("ideal", "bench", "plate"):
         for task in ("ball", "stick", "die"):
             tuned = task_spec(task).tuning(level)
             fixed = CentroidConfig.for_task(task, level=level)
@@ -76,7 +76,8 @@ def test_config_modes_and_task_constants():
             prop = CentroidConfig.for_task(task, mode="proportional", level=level)
             assert prop.gain_mm_per_px == tuned.gain_mm_per_px and prop.gain_mm_per_px in GAIN_GRID
     # the values the grid searches found (docs/control.md)
-    assert CentroidConfig.for_task("die", level="bench").step_mm == 2.0
+    assert CentroidConfig.for_task("die", level="plate").step_mm == 2.0
+    assert CentroidConfig.for_task("die", level="bench").step_mm == 0.5
     assert CentroidConfig.for_task("stick", mode="proportional", level="ideal").gain_mm_per_px == -0.5
     assert CentroidConfig.for_task("die") == CentroidConfig.for_task("die", level="bench")  # the default level
     assert CentroidConfig.for_task("ball", step_mm=2.0).step_mm == 2.0

@@ -46,5 +46,5 @@ def test_bench_rig_prints_figures():
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     rows = {line.split()[1]: line.split() for line in done.stdout.splitlines() if line.startswith("ball")}
-    assert set(rows) == {"bench", "ideal", "yielding"}  # every level, side by side
+    assert set(rows) == {"bench", "ideal", "plate"}  # every level, side by side
     assert all(float(row[2]) > 0 for row in rows.values())

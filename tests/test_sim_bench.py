@@ -56,8 +56,10 @@ def test_a_fast_drag_rolls_the_ball_and_a_lift_loses_it_from_under_the_finger():
     """Rolling between the gel and the bowl asks for a tangential force of about m a / 3 (1.4 g
     at the stage's 500 mm/s^2: 0.2 mN), a thousandth of what steel on silicone (0.5) offers
     under a 2 N press, so even the fastest jog rolls the ball instead of slipping it (README:
-    ball slip). What loses the ball on the bench is a lift: the bowl takes it back."""
-    with bench_rig("ball") as rig:
+    ball slip). What loses the ball on the bench is a lift: the bowl takes it back. On the plate:
+    a ball sunk in the yielding gel's dimple is carried further than a roller between two flat
+    surfaces (6.0 mm of this 10 mm drag; tests/test_yielding_gel.py measures that)."""
+    with bench_rig("ball", gel=GelBench(yields=False)) as rig:
         rig.press(0.6)
         start, here = rig.ground_truth(), rig.stage.position_mm
         rig.stage.jog_watched(here[0], here[1] + 10.0, here[2], feed_mm_min=rig.stage.max_feed_mm_min,
@@ -82,6 +84,7 @@ def test_the_gel_relaxes_under_a_held_press_only_on_the_bench(level):
     effects = BenchEffects(enabled=frozenset({"gel"}))
     with open_sim_rig("ball", level=level, seed=0, effects=effects) as rig:
         rig.press(0.8)
+        rig.world.settle(0.1)  # past the press's own transient (a ball in the yielding gel: 1.72 N, 0.1 s later 1.22)
         first = rig.force_n()
         rig.world.settle(1.5)
         ratio = rig.force_n() / first

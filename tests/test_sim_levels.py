@@ -21,10 +21,13 @@ def test_specs_name_the_level_and_bad_ones_say_what_is_valid():
         open_rig("sim:ball:hard")
     with pytest.raises(RigSpecError, match="TASK one of ball, stick, die"):
         open_rig("sim:cube:bench")
+    with pytest.raises(RigSpecError, match="the yielding level became the bench level .* the plate level"):
+        open_rig("sim:ball:yielding")  # its former name says what became of it
     for level in LEVELS:
         with open_rig(f"sim:ball:{level}") as rig:
             assert rig.spec == sim_spec("ball", level) == f"sim:ball:{level}"
             assert rig.level == level and (rig.effects is None) == (level == "ideal")
+            assert (rig.world.bed is not None) == (level == "bench")  # only the bench level's gel yields
 
 
 def test_a_dataset_records_the_level_that_made_it_and_resume_refuses_another(tmp_path):
@@ -41,5 +44,8 @@ def test_a_rig_toml_chooses_the_level_of_its_simulated_parts(tmp_path):
     with open_rig(str(path)) as rig:
         assert rig.spec == "sim:ball:ideal"
     path.write_text('task = "ball"\nlevel = "hard"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n')
-    with pytest.raises(ConfigError, match="level must be one of bench, ideal"):
+    with pytest.raises(ConfigError, match="level: unknown simulator level 'hard'; valid levels are bench, ideal"):
+        open_rig(str(path))
+    path.write_text('task = "ball"\nlevel = "yielding"\n[stage]\nkind = "sim"\n[sensor]\nkind = "sim"\n')
+    with pytest.raises(ConfigError, match="yielding level became the bench level"):
         open_rig(str(path))

@@ -106,7 +106,7 @@ def studio_command(rig: str, workspace: Path):
     assert proc.returncode == 0 and "Traceback" not in text, text
 
 
-@pytest.mark.parametrize("rig", ["sim:ball", "sim:stick", "sim:die", "sim:die:yielding"])
+@pytest.mark.parametrize("rig", ["sim:ball", "sim:stick", "sim:die", "sim:die:plate"])
 def test_the_studio_command_serves_a_working_page_on_every_rig(browser, tmp_path, rig):
     task = rig.split(":")[1]
     with studio_command(rig, tmp_path / "recordings") as url, open_page(browser, url) as (page, _):

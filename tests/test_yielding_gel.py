@@ -1,13 +1,13 @@
-"""A gel that yields (issue 24, part 2), on the ``yielding`` level, through the public API and
+"""A gel that yields (issue 24, part 2), on the bench level, through the public API and
 ``ground_truth()``.
 
-The bench level's gel is a rigid plate on a spring: its load has nothing to do with the imprint
-the optics draw, a pressed die meets a flat plate and a ball a roller's two flat surfaces. The
-yielding gel is an elastic foundation (K = 3 G / h) of tiles (rig/sim/gel_bed.py). Run on the
-bench plate (``LEVEL = "bench"``) the load, die and ball tests fail (load 0.29-2.8 x K times the
-imprint; the die tips in 4 of 8; the ball rolls 1.49 mm); the relaxation and stick tests pass
-there too: they hold what the plate already did and the yielding gel must keep. All pass under
-tests/pins.py's float noise (seeds 0-3).
+The plate level's gel (the bench level's until 2026-12-25) is a rigid plate on a spring: its
+load has nothing to do with the imprint the optics draw, a pressed die meets a flat plate and a
+ball a roller's two flat surfaces. The bench level's gel is an elastic foundation (K = 3 G / h)
+carried by tiles (rig/sim/gel_bed.py). Run on the plate (``LEVEL = "plate"``) the load, die and
+ball tests fail (load 0.29-2.8 x K times the imprint; the die tips in 4 of 8; the ball rolls
+1.49 mm); the relaxation and stick tests pass there too: they hold what the plate already did
+and the yielding gel must keep. All pass under tests/pins.py's float noise (seeds 0-3).
 """
 
 import math
@@ -20,7 +20,7 @@ from tactile_studio.rig import open_rig
 from tactile_studio.rig.contact import guarded_stage, in_contact, press_to_contact
 from tactile_studio.rig.sim.bench import GelBench
 
-LEVEL = "yielding"
+LEVEL = "bench"
 K = GelBench().foundation_modulus_n_mm3  # N/mm^3: 3 x 0.1 MPa / 2 mm
 
 
@@ -50,7 +50,7 @@ def held_readings(rig, seconds: float, every_s: float = 0.02):
 @pytest.mark.parametrize("task", ["die", "ball", "stick"])
 def test_the_load_is_the_foundation_under_the_imprint_the_optics_draw(task):
     """One height map: what the load cell reads is K times the integral of the indentation the
-    sensor draws (medians over a 0.2 s hold, pressed 0.6 mm). The bench level's plate reads
+    sensor draws (medians over a 0.2 s hold, pressed 0.6 mm). The plate level reads
     3.3 N/mm of its own whatever the object's shape."""
     with open_rig(f"sim:{task}:{LEVEL}", seed=0) as rig:
         pressed(rig, task, 0.6)
@@ -83,12 +83,12 @@ def test_a_held_press_relaxes_and_the_gel_recovers_after_a_lift():
 def test_a_dragged_die_tips_in_most_directions_under_the_force_limit():
     """Pressed 1 mm past first contact (as far as the 6 N limit lets it) and dragged 8 mm in
     1 mm moves: its edges sink in, it tilts and goes over. ``benchmarks/die_drag_tips.py
-    --level yielding --drag 8`` (the same resets): 6 of 8, peak 5.8 N; the two drags aimed at a
-    vertex lift the die onto it and never tip. The bench plate: 4 of 8 here. The die's path
+    --level bench --drag 8`` (the same resets): 6 of 8, peak 5.8 N; the two drags aimed at a
+    vertex lift the die onto it and never tip. The plate: 4 of 8 here. The die's path
     parts at the first move under a rounding difference (tests/pins.py), so one direction's
     outcome may differ on another machine: the test asks for 5.
 
-    Not met: the issue's 6 mm. Over 6 mm the die tips in 2 of 8 (the bench plate: 2): a top
+    Not met: the issue's 6 mm. Over 6 mm the die tips in 2 of 8 (the plate: 2): a top
     held perfectly reaches the tipping point (21 deg) only after 5.2 mm
     (benchmarks/die_tip_statics.py), and its friction's creep (it rolls 3.5 deg per mm of
     drag, against 4 for a perfect grip) takes the rest: at 6 mm it is at 21 deg, not over."""
@@ -122,7 +122,7 @@ def test_a_stick_cap_is_gripped_and_dragged():
 
 def test_a_ball_in_its_dimple_goes_further_than_a_pure_roller():
     """Between a moving rigid plate and a fixed bowl a ball rolls at half the plate's speed (the
-    bench level: 1.49 mm for a 3 mm drag, however hard it is pressed). Sunk in the yielding gel's
+    plate level: 1.49 mm for a 3 mm drag, however hard it is pressed). Sunk in the yielding gel's
     dimple, the gel grips it around its flank too, nearer its centre than its top: it rolls on a
     smaller radius there and goes further, the more so the deeper the dimple (0.5 mm: 1.54 mm;
     1.2 mm: 1.82; docs/yielding-gel.md)."""
@@ -138,7 +138,7 @@ def test_a_ball_in_its_dimple_goes_further_than_a_pure_roller():
 
 def test_a_drag_loads_the_gel_sideways_so_the_imprint_shears():
     """The optics shear the imprint by the tangential load on the gel (gel_bench.py); on the
-    yielding level that load is on the tiles, not the pad (it read 0 N there before)."""
+    yielding gel that load is on the tiles, not the pad (it read 0 N there before)."""
     with open_rig(f"sim:die:{LEVEL}", seed=0) as rig:
         stage, at = pressed(rig, "die", 0.5)
         stage.move_to_holding_depth(at[0] + 1.0, at[1], at[2])

@@ -36,7 +36,7 @@ from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.fileio import atomic_write_bytes, read_json_object
 from tactile_studio.provenance import describe, environment
 from tactile_studio.rig import sim_spec
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, level_problem
 from tactile_studio.tasks import task_spec
 
 # The paper's dataset sizes: Tian et al., "Manipulation by Feel", ICRA 2019, collected 7400 ball,
@@ -76,8 +76,8 @@ class Plan:
     def __post_init__(self) -> None:
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or set(self.tasks) - set(TASKS):
             raise ConfigError(f"--task must name some of {', '.join(TASKS)} (or all), each once; got {list(self.tasks)}")
-        if self.level not in LEVELS:
-            raise ConfigError(f"--level must be one of {', '.join(LEVELS)}, got {self.level!r}")
+        if level_problem(self.level):
+            raise ConfigError(f"--level: {level_problem(self.level)}")
         f = self.fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not math.isfinite(f) or not 0 < f <= 1:
             raise ConfigError(f"--fraction must be a number in (0, 1] (1: the paper's scale, 0.1: a quick "

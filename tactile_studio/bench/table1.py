@@ -49,7 +49,7 @@ from tactile_studio.fileio import atomic_write_bytes
 from tactile_studio.model.checkpoint import bundled_name
 from tactile_studio.provenance import describe, environment
 from tactile_studio.rig import SIM_TASKS, sim_spec
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, LEVELS
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, EFFECTS, level_problem
 from tactile_studio.tasks import task_spec
 
 LABELS = {"mpc": "tactile MPC", "mpc_plus": "tactile MPC + refinement, effort penalty, offset correction (not in the paper)",
@@ -82,8 +82,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.task not in SIM_TASKS:
             raise ConfigError(f"BenchConfig.task must be one of {', '.join(SIM_TASKS)}, got {self.task!r}")
-        if self.level not in LEVELS:
-            raise ConfigError(f"BenchConfig.level must be one of {', '.join(LEVELS)}, got {self.level!r}")
+        if level_problem(self.level):
+            raise ConfigError(f"BenchConfig.level: {level_problem(self.level)}")
         if self.effects is not None and (self.level != "bench" or set(self.effects) - set(EFFECTS)):
             raise ConfigError(f"BenchConfig.effects: some of {', '.join(EFFECTS)} on the bench level, "
                               f"got {self.effects!r} on {self.level!r}")

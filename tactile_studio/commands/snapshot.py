@@ -15,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Reset the rig, press the sensor into the object, optionally make a few "
         "moves, and save the sensor's frame to a PNG so you can look at it.",
     )
-    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick or sim:die, optionally :bench, :ideal or :yielding (default sim:ball, at the bench level)")
+    p.add_argument("--rig", default="sim:ball", help="rig spec: sim:ball, sim:stick or sim:die, optionally :bench, :ideal or :plate (default sim:ball, at the bench level)")
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
     p.add_argument("--press", type=float, default=0.8, metavar="MM",
                    help="how far to press in past first contact, mm (default 0.8; 0 = just touching)")

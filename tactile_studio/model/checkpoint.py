@@ -37,7 +37,7 @@ BUNDLED = (*TASK_NAMES, *(f"{t}-ideal" for t in TASK_NAMES))
 
 
 def bundled_name(task: str, level: str | None = None) -> str:
-    """The bundled model for ``task`` on a simulator ``level`` (default and hardware: bench)."""
+    """The bundled model for ``task`` on a simulator ``level`` (default, hardware and the plate level: bench)."""
     return f"{task}-ideal" if level == "ideal" else task
 
 

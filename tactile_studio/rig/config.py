@@ -38,7 +38,7 @@ from tactile_studio.rig.base import Limits
 from tactile_studio.rig.camera import CameraConfig
 from tactile_studio.rig.grbl import MAX_BAUD, GrblConfig
 from tactile_studio.rig.guard_config import GuardConfig, default_guard
-from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, LEVELS
+from tactile_studio.rig.sim.bench import DEFAULT_LEVEL, level_problem
 from tactile_studio.tasks import TASK_NAMES as TASKS
 
 
@@ -330,8 +330,8 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
         if simulated and task is None:
             raise ConfigError(f"task is required when a part is 'sim': one of {', '.join(TASKS)}")
         level = data.get("level", DEFAULT_LEVEL)
-        if level not in LEVELS:
-            raise ConfigError(f"level must be one of {', '.join(LEVELS)} (the simulator's), got {level!r}")
+        if level_problem(level):
+            raise ConfigError(f"level: {level_problem(level)}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard, level=level, reset=reset)

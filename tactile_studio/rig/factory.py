@@ -71,4 +71,4 @@ def open_rig(spec: str = "sim:ball", *, seed: int | np.random.Generator | None =
 
         return open_rig_from_toml(path, seed=seed)
     raise RigSpecError(f"unknown rig spec {spec!r}; valid specs are: {', '.join(SIM_SPECS)} "
-                       f"(optionally :bench, :ideal or :yielding), or path/to/rig.toml")
+                       f"(optionally :bench, :ideal or :plate), or path/to/rig.toml")

@@ -1,13 +1,18 @@
-"""The simulated rig's two levels, and every effect of the realistic *bench* level in one place.
+"""The simulated rig's levels, and every effect of the realistic *bench* level in one place.
 
 ``ideal``: the rig as it was built first: grippy contacts, a perfectly elastic gel, an exact
 stage and a clean camera. Kept bit for bit with the locked versions on one instruction set
 (``tests/test_pins.py`` pins its episodes).
 
-``bench`` (the default): what the paper's real bench has and the ideal rig lacks. Each
-parameter below carries its value's physical source. They were fixed from those sources
-before any controller ran on this level, and are never tuned against the controllers; a
-change here must cite a better source, not a better benchmark score.
+``bench`` (the default): what the paper's real bench has and the ideal rig lacks, its gel a
+compliant layer that yields (an elastic foundation, ``rig/sim/gel_bed.py``). Each parameter
+below carries its value's physical source. They were fixed from those sources before any
+controller ran on this level, and are never tuned against the controllers; a change here must
+cite a better source, not a better benchmark score.
+
+``plate``: the bench level as it was until 2026-12-25, its gel a rigid plate on one spring
+(every other effect the bench level's). Kept for the datasets and the comparisons made on it;
+it runs with the bench level's bundled models.
 
 A level is chosen by the rig spec: ``sim:ball`` (bench), ``sim:ball:bench``,
 ``sim:ball:ideal``; in a ``rig.toml``, ``level = "ideal"`` next to ``task``.
@@ -19,15 +24,27 @@ from dataclasses import dataclass, field
 
 from tactile_studio.errors import RigSpecError
 
-LEVELS = ("bench", "ideal", "yielding")
+LEVELS = ("bench", "ideal", "plate")
 DEFAULT_LEVEL = "bench"
+# Names a level had before, and what became of it.
+FORMER_LEVELS = {"yielding": "the yielding level became the bench level on 2026-12-25 (the bench level's gel "
+                             "yields): use bench; the rigid plate the bench level had before is the plate level"}
+
+
+def level_problem(level) -> str | None:
+    """What is wrong with ``level`` as a simulator level (None: it is one of :data:`LEVELS`)."""
+    if level in LEVELS:
+        return None
+    former = FORMER_LEVELS.get(level) if isinstance(level, str) else None
+    return (f"unknown simulator level {level!r}; valid levels are {', '.join(LEVELS)} (e.g. sim:ball:{LEVELS[0]})"
+            + (f"; {former}" if former else ""))
 
 
 def check_level(level: str) -> str:
     """``level`` if it is one of :data:`LEVELS`, else a :class:`RigSpecError` naming them."""
-    if level not in LEVELS:
-        raise RigSpecError(f"unknown simulator level {level!r}; valid levels are {', '.join(LEVELS)} "
-                           f"(e.g. sim:ball:{LEVELS[0]})")
+    problem = level_problem(level)
+    if problem:
+        raise RigSpecError(problem)
     return level
 
 
@@ -96,9 +113,8 @@ class GelBench:
     max_shear_mm: float = 1.0  # the surface cannot shear further than about half its thickness
     # Whether the layer yields: an elastic foundation of K = E / h = 3 G / h (gel_bed.py), its load
     # carried by a few tiles placed on the patch the object presses, instead of a rigid plate on
-    # the gel's spring. Off on the bench level until its datasets and bundled models are
-    # collected and trained again on it; the ``yielding`` level switches it on.
-    yields: bool = False
+    # the gel's spring (the ``plate`` level's).
+    yields: bool = True
     # The backing's mount and load cell, in series with the layer: stiff enough that the layer
     # carries the compliance (a die face pressed flat: 5.8 N/mm of layer, 50 of mount), and a
     # mass that keeps that spring stable at the physics' 2 ms step. Numerical, not sourced: a
@@ -179,9 +195,9 @@ class BenchEffects:
 
 
 def effects_for(level: str) -> BenchEffects | None:
-    """The effects of a level: all of them for ``bench`` and ``yielding`` (its gel yields),
-    None for ``ideal``."""
+    """The effects of a level: all of them for ``bench`` (its gel yields) and ``plate`` (its
+    gel a rigid plate), None for ``ideal``."""
     level = check_level(level)
     if level == "ideal":
         return None
-    return BenchEffects(gel=GelBench(yields=level == "yielding"))
+    return BenchEffects(gel=GelBench(yields=level == "bench"))

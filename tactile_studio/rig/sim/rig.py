@@ -248,7 +248,7 @@ def open_sim_rig(
     physics: PhysicsConfig | None = None,
     effects: BenchEffects | None = None,
 ) -> SimRig:
-    """Build the simulated rig of a task at a level (``bench``, ``yielding`` or ``ideal``), reset to its start state.
+    """Build the simulated rig of a task at a level (``bench``, ``plate`` or ``ideal``), reset to its start state.
 
     ``effects``: on the bench level, which effects act and their parameters (default: all,
     as :mod:`tactile_studio.rig.sim.bench` gives them); ignored on the ideal level.

@@ -1,11 +1,12 @@
-"""Where a physics step's time goes, bench level against yielding: MuJoCo's step, its collision
-stage alone, and the yielding gel's bed update (per physics step: it runs every 10).
+"""Where a physics step's time goes, the bench level (its gel yields) against the plate level:
+MuJoCo's step, its collision stage alone, and the yielding gel's bed update (per physics step: it
+runs every 10).
 
-    python benchmarks/yielding_step_cost.py [--task all] [--repeats 5] [--n 400]
+    python benchmarks/gel_step_cost.py [--task all] [--repeats 5] [--n 400]
 
 For each task and level the rig is reset and pressed 0.8 mm past first contact (``Rig.press``),
 then, with the stage held still, ``mj_step``, ``mj_collision`` and the world's every-10-steps
-bookkeeping (``SimWorld._after_steps(10)``: on the yielding level the bed's update, the field
+bookkeeping (``SimWorld._after_steps(10)``: on the bench level the bed's update, the field
 sampled, the dashpots, the tiles placed and their stiffness) are each timed ``--n`` times in a
 row, ``--repeats`` times; the medians are printed in microseconds, with the contact count, the
 constraint rows and the solver's iterations in that state. Timing a held state leaves out what a move adds (the
@@ -29,7 +30,7 @@ import mujoco  # noqa: E402
 from tactile_studio.rig import open_rig, sim_spec  # noqa: E402
 
 TASKS = ("ball", "stick", "die")
-LEVELS = ("bench", "yielding")
+LEVELS = ("plate", "bench")
 PRESS_MM = 0.8
 
 
