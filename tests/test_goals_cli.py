@@ -50,7 +50,9 @@ def test_a_taken_name_is_refused_and_the_first_goal_stays_intact(tmp_path, capsy
 
 def test_show_prints_the_metadata_and_out_writes_the_stored_image(tmp_path, capsys):
     goals = tmp_path / "goals"
-    assert main(["goals", "capture", "--rig", "sim:die", "--dir", str(goals), "--name", "die-20", "--press", "1"]) == 0
+    # 0.5 mm: a die face flat in the bench level's yielding gel takes 5.8 N/mm, and a press at the stage's feed
+    # overshoots it: 0.6 mm meets the 6 N limit (3.5 N at rest)
+    assert main(["goals", "capture", "--rig", "sim:die", "--dir", str(goals), "--name", "die-20", "--press", "0.5"]) == 0
     capsys.readouterr()
     out_png = tmp_path / "shown" / "die.png"
     assert main(["goals", "show", "die-20", "--dir", str(goals), "--out", str(out_png)]) == 0

@@ -282,11 +282,15 @@ def sim_guard(rig, max_force_n, seen):
 
 
 def test_guarded_stage_needs_only_the_rig():
-    with open_rig("sim:ball", seed=0) as rig:
+    with open_rig("sim:ball:plate", seed=0) as rig:
         guard = guarded_stage(rig)
         assert isinstance(guard, Stage) and guard.config.max_force_n == 6.0
-        assert guard.config.substep_mm == pytest.approx(0.25 * 6.0 / 3.3)  # from the sim gel's stiffness
+        assert guard.config.substep_mm == pytest.approx(0.25 * 6.0 / 3.3)  # from the plate's 3.3 N/mm spring
         assert "during moves" in guard.info()["contact guard"]
+    with open_rig("sim:ball", seed=0) as rig:  # the bench level's yielding gel: its stiffest against the ball
+        stiffness = rig.gel_stiffness_n_per_mm
+        assert 3.3 < stiffness <= 50.0  # K over the ball's largest pressed area; at most the mount's
+        assert guarded_stage(rig).config.substep_mm == pytest.approx(0.25 * 6.0 / stiffness)
 
 
 def test_a_downward_jog_into_the_ball_stops_at_the_limit():

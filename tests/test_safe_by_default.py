@@ -53,7 +53,7 @@ def test_a_minimal_rig_file_guards_a_descent_into_the_object(tmp_path, device): 
         assert isinstance(rig.stage, GuardedStage) and rig.warnings == []
         with pytest.raises(ContactLimitError, match="contact guard: (force|image deviation)"):
             rig.stage.move_to(0.0, 0.0, -19.9)
-        assert -19.0 < rig.stage.position_mm[2] < -3.0  # stopped in the ball, far above the target
+        assert -19.0 < rig.stage.position_mm[2] < -1.5  # stopped in the ball (its top at -1.5 here), far above the target
         assert rig.sensor.force_n() <= 6.0  # the default force limit where a force is known
 
 

@@ -206,6 +206,6 @@ def test_a_shorter_gel_travel_is_a_hard_stop_too():
     from tactile_studio.rig.sim.rig import open_sim_rig
     from tactile_studio.rig.sim.world import PhysicsConfig
 
-    with open_sim_rig("die", seed=0, physics=PhysicsConfig(gel_travel_mm=1.0)) as rig:
+    with open_sim_rig("die", level="plate", seed=0, physics=PhysicsConfig(gel_travel_mm=1.0)) as rig:  # the plate's travel
         rig.press(2.0)  # 2 mm past first contact through the stage
         assert 0.98 <= rig.world.gel_compression_mm() <= 1.05

@@ -176,6 +176,11 @@ def contact_test(rig: Rig, *, force_n: float, deviation_levels: float) -> Callab
 
 
 PROBE_RESOLUTION_MM = 0.05  # a probing descent checks for contact at least this often
+# A probe's contact holds on this many checks in a row: a contact persists as the descent goes on,
+# a jolt does not. A load cell reads the carriage's acceleration too as a descent begins (the
+# bench level's yielding gel, its mount 0.5 kg on 50 N/mm: 0.085 N at the first check, over the
+# 0.05 N contact test, 0.03 at the second, then 0), and took a start in air for a touch.
+PROBE_CONFIRM_CHECKS = 2
 
 
 def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, feed_mm_min: float,
@@ -197,11 +202,13 @@ def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, fe
     if touching():
         return float(stage.position_mm[2])
     found: list[bool] = []
+    in_a_row = [0]
 
     def stop_when() -> bool:
         if cancel is not None and cancel():
             return True
-        if touching():
+        in_a_row[0] = in_a_row[0] + 1 if touching() else 0
+        if in_a_row[0] >= PROBE_CONFIRM_CHECKS:
             found.append(True)
             return True
         return False
