@@ -193,7 +193,7 @@ def test_the_machines_feed_hold_ends_a_continuous_jog_with_an_error_not_a_restar
         jog = Background(lambda: st.jog_watched(-30.0, 0.0, 0.0, feed_mm_min=1200.0, stop_when=lambda: False,
                                                 every_mm=every_mm))
         wait_until(lambda: dev.pos[0] < -2.0, 10.0, "the jog", poll_s=0.002)
-        dev.press_feed_hold()
+        dev.press_feed_hold_in_motion()  # on a loaded host, not while the machine waits for the next segment
         error = jog.join()
         assert isinstance(error, StageInterruptedError) and "feed-hold button" in str(error)
         starts = dev.jogs_started

@@ -209,6 +209,19 @@ class FakeGrbl:
         with self._lock:
             self._realtime(ord("!"))
 
+    def press_feed_hold_in_motion(self, timeout_s: float = 5.0) -> None:
+        """The feed-hold button, pressed while the machine moves: a host behind its segmented jog
+        leaves the machine idle at a segment's end for a moment, and a hold there does nothing."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                self._tick(time.monotonic())
+                if self.motion is not None:
+                    self._realtime(ord("!"))
+                    return
+            time.sleep(0.001)
+        raise AssertionError(f"the machine did not move within {timeout_s} s")
+
     def press_reset(self) -> None:
         """The reset button on the machine (the same as 0x18, not on the serial line)."""
         with self._lock:
