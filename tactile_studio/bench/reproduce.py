@@ -76,8 +76,8 @@ class Plan:
     def __post_init__(self) -> None:
         if not self.tasks or len(set(self.tasks)) != len(self.tasks) or set(self.tasks) - set(TASKS):
             raise ConfigError(f"--task must name some of {', '.join(TASKS)} (or all), each once; got {list(self.tasks)}")
-        if level_problem(self.level):
-            raise ConfigError(f"--level: {level_problem(self.level)}")
+        if problem := level_problem(self.level):
+            raise ConfigError(f"--level: {problem}")
         f = self.fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not math.isfinite(f) or not 0 < f <= 1:
             raise ConfigError(f"--fraction must be a number in (0, 1] (1: the paper's scale, 0.1: a quick "

@@ -82,8 +82,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.task not in SIM_TASKS:
             raise ConfigError(f"BenchConfig.task must be one of {', '.join(SIM_TASKS)}, got {self.task!r}")
-        if level_problem(self.level):
-            raise ConfigError(f"BenchConfig.level: {level_problem(self.level)}")
+        if problem := level_problem(self.level):
+            raise ConfigError(f"BenchConfig.level: {problem}")
         if self.effects is not None and (self.level != "bench" or set(self.effects) - set(EFFECTS)):
             raise ConfigError(f"BenchConfig.effects: some of {', '.join(EFFECTS)} on the bench level, "
                               f"got {self.effects!r} on {self.level!r}")

@@ -330,8 +330,8 @@ def parse_rig_config(data: dict, *, path: str = "rig.toml") -> RigConfig:
         if simulated and task is None:
             raise ConfigError(f"task is required when a part is 'sim': one of {', '.join(TASKS)}")
         level = data.get("level", DEFAULT_LEVEL)
-        if level_problem(level):
-            raise ConfigError(f"level: {level_problem(level)}")
+        if problem := level_problem(level):
+            raise ConfigError(f"level: {problem}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return RigConfig(path=path, task=task, stage=stage, sensor=sensor, guard=guard, level=level, reset=reset)

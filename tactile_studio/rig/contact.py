@@ -186,7 +186,8 @@ PROBE_CONFIRM_CHECKS = 2
 def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, feed_mm_min: float,
                         cancel: Callable[[], bool] | None = None,
                         resolution_mm: float = PROBE_RESOLUTION_MM) -> float | None:
-    """Probe: one slow, continuous descent under the guard until ``touching()``, then stop there.
+    """Probe: one slow, continuous descent under the guard until ``touching()`` holds on
+    :data:`PROBE_CONFIRM_CHECKS` checks in a row, then stop there.
 
     The descent is a single jog toward the bottom of the travel (see
     :meth:`GuardedStage.jog_watched`), checked at least every ``resolution_mm``.
@@ -202,13 +203,14 @@ def lower_until_contact(stage: GuardedStage, touching: Callable[[], bool], *, fe
     if touching():
         return float(stage.position_mm[2])
     found: list[bool] = []
-    in_a_row = [0]
+    in_a_row = 0
 
     def stop_when() -> bool:
+        nonlocal in_a_row
         if cancel is not None and cancel():
             return True
-        in_a_row[0] = in_a_row[0] + 1 if touching() else 0
-        if in_a_row[0] >= PROBE_CONFIRM_CHECKS:
+        in_a_row = in_a_row + 1 if touching() else 0
+        if in_a_row >= PROBE_CONFIRM_CHECKS:
             found.append(True)
             return True
         return False

@@ -42,8 +42,7 @@ def level_problem(level) -> str | None:
 
 def check_level(level: str) -> str:
     """``level`` if it is one of :data:`LEVELS`, else a :class:`RigSpecError` naming them."""
-    problem = level_problem(level)
-    if problem:
+    if problem := level_problem(level):
         raise RigSpecError(problem)
     return level
 
