@@ -48,6 +48,7 @@ class Goal:
     truth: dict  # truth_dict(): centroid_mm, die_top_face, stick_deflection_deg, force_n
     start_truth: dict  # the truth right after pressing, before the moves
     attempts: int
+    repositions: int = 0  # lift-reposition-press cycles it took: > 0, reaching it from the start takes a lift
 
 
 def make_goal(rig: Rig, rng: np.random.Generator, *, goal_cfg: GoalConfig | None = None,
@@ -71,7 +72,8 @@ def make_goal(rig: Rig, rng: np.random.Generator, *, goal_cfg: GoalConfig | None
         image, truth = rig.sensor.read(), truth_dict(rig.ground_truth())
         session.lift()
         if _acceptable(truth, start_truth, gc):
-            return Goal(image=image, truth=truth, start_truth=start_truth, attempts=attempt)
+            return Goal(image=image, truth=truth, start_truth=start_truth, attempts=attempt,
+                        repositions=cycles - 1)
     raise RecordingError(f"no acceptable goal on {rig.spec} in {gc.attempts} attempts (contact lost or at the edge)")
 
 

@@ -169,6 +169,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
             "p90_l2_mm": _percentile([e["l2_mm"] for e in eps], 90),
             "median_deflection_err_deg": median_or_none([e["deflection_err_deg"] for e in eps])
             if any(e["deflection_err_deg"] is not None for e in eps) else None,
+            "lift_goals": _lift_goals(eps),
             "episodes": eps,
         }
     by_controller = {name: _replan_summary(v) for name, v in replan.items()}
@@ -189,6 +190,41 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
                    "torch_threads": torch.get_num_threads(),
                    "goals": asdict(cfg.goals)},
     }
+
+
+DEFLECTION_REACHED_DEG = 3.0  # a stick run reached its goal's deflection within this (issue 26)
+
+
+def _lift_goals(eps: list[dict]) -> dict | None:
+    """On the goals that took a lift to make: how many, in how many runs the controller lifted
+    and pressed again, and (the stick) how many ended within DEFLECTION_REACHED_DEG of the
+    goal's deflection. None where no goal took a lift."""
+    lifts = [e for e in eps if e.get("goal_lifts")]
+    if not lifts:
+        return None
+    out = {"goals": len(lifts), "lifted_and_pressed": int(sum(bool(e.get("lifted_and_pressed")) for e in lifts))}
+    errs = [e.get("deflection_err_deg") for e in lifts]
+    if any(v is not None for v in errs):
+        out["deflection_reached"] = int(sum(v is not None and v <= DEFLECTION_REACHED_DEG for v in errs))
+    return out
+
+
+def lift_goals_markdown(all_results: list[dict]) -> str | None:
+    """A line per task whose goals took lifts: per controller, runs that lifted and pressed again,
+    and runs that reached the goal's deflection, out of those goals."""
+    lines = []
+    for r in all_results:
+        parts = []
+        for name, c in r["controllers"].items():
+            g = c.get("lift_goals")
+            if g:
+                reached = "" if "deflection_reached" not in g else (
+                    f", reached the deflection (within {DEFLECTION_REACHED_DEG:g}°) in {g['deflection_reached']}")
+                parts.append(f"{LABELS[name]} lifted and pressed again in {g['lifted_and_pressed']}{reached}")
+        if parts:
+            goals = next(c["lift_goals"]["goals"] for c in r["controllers"].values() if c.get("lift_goals"))
+            lines.append(f"{task_spec(r['task']).label}, the {goals} goals that took a lift: " + "; ".join(parts) + ".")
+    return "\n".join(lines) if lines else None
 
 
 def _centroid_summary(name: str, cfg: BenchConfig) -> dict:
@@ -239,6 +275,9 @@ def table_markdown(all_results: list[dict]) -> str:
         notes.append("Die: tipped in = the runs in which the die's top face changed at all.")
     if notes:
         lines += ["", " ".join(notes)]
+    lifts = lift_goals_markdown(all_results)
+    if lifts:
+        lines += ["", lifts]
     if "centroid_p" in names:
         lines.append("")
         lines.append("The proportional centroid controller (step = gain x centroid error) is a stronger baseline "

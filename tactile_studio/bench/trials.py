@@ -74,6 +74,14 @@ def make_controller(name: str, cfg, predictor, rng: np.random.Generator, rig=Non
                             rig=rig)
 
 
+def lifted_and_pressed(centroids_mm: np.ndarray) -> bool:
+    """Whether a run left contact and pressed again: a frame after the first without a contact
+    (the simulator's truth centroid is NaN) followed by one with a contact."""
+    touching = np.isfinite(np.asarray(centroids_mm, dtype=float)).all(axis=1)
+    left = np.flatnonzero(~touching[1:]) + 1
+    return bool(left.size and touching[left[0]:].any())
+
+
 def run_trial(rig, cfg, predictor, index: int, out: Path | None) -> Trial:
     """Trial ``index`` of ``cfg`` on ``rig``: draw the goal, run every controller, write the runs
     under ``out/runs/<controller>/ep_XXX`` (if ``out`` and ``cfg.save_runs``)."""
@@ -99,6 +107,8 @@ def run_trial(rig, cfg, predictor, index: int, out: Path | None) -> Trial:
                          "goal_face": goal.truth["die_top_face"], "final_face": final.get("die_top_face"),
                          "deflection_err_deg": m.get("deflection_err_deg"),
                          "tipped": None if faces is None or len(faces) == 0 else bool(np.any(faces != faces[0])),
+                         "goal_lifts": goal.repositions > 0,
+                         "lifted_and_pressed": lifted_and_pressed(record.arrays["truth_centroid_mm"]),
                          "run": None if run_dir is None else str(run_dir.relative_to(out))}
         if name in PLANNERS:
             replan[name] = record.arrays["replan_s"][record.arrays["planned"]].tolist()

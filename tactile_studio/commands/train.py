@@ -37,9 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=_TrainConfigDefaults)
     p.add_argument("--data", type=Path, required=True, help="dataset directory")
     p.add_argument("--out", type=Path, required=True, help="model directory, e.g. recordings/models/ball")
-    p.add_argument("--config", choices=("fast", "sharp", "paper", "tiny"), default=None,
+    p.add_argument("--config", choices=("fast", "sharp", "full", "paper", "tiny"), default=None,
                    help="fast (predicts at 24x32, for a CPU), sharp (fast plus a cumulative warp of the last "
-                        "real frame, which keeps the imprint's detail), paper (the SAVP, for a GPU), tiny (tests)")
+                        "real frame, which keeps the imprint's detail), full (fast at the recorded 48x64, where "
+                        "the die's numerals live; 4x the compute), paper (the SAVP, for a GPU), tiny (tests)")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps in all")
     p.add_argument("--batch-size", type=int, default=None, help="training windows per step")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate")

@@ -26,6 +26,14 @@ from tactile_studio.errors import ConfigError
 CostFn = Callable[[np.ndarray], np.ndarray]  # (N, T, D) float -> (N,) float, lower is better
 
 
+class PlanningStopped(Exception):
+    """Raised by a cost callable (or checked by ``stop``) to end an optimisation early.
+
+    :meth:`CEM.optimize` then returns what its finished iterations found; raised during the
+    first iteration, it propagates (there is nothing to return).
+    """
+
+
 @dataclass(frozen=True)
 class CEMConfig:
     """CEM settings; the defaults are the paper's."""
@@ -187,7 +195,8 @@ class CEM:
         return z.reshape(n, horizon * dim)
 
     def optimize(self, cost_fn: CostFn, *, horizon: int, dim: int, lower, upper,
-                 init_mean: np.ndarray | None = None, init_std: float | np.ndarray | None = None) -> CEMResult:
+                 init_mean: np.ndarray | None = None, init_std: float | np.ndarray | None = None,
+                 stop: Callable[[], bool] | None = None) -> CEMResult:
         """Minimise ``cost_fn`` over sequences of ``horizon`` actions of ``dim`` components.
 
         Args:
@@ -197,9 +206,16 @@ class CEM:
             lower, upper: bounds, scalars or arrays broadcastable to (T, D); samples are clipped into them.
             init_mean: (T, D) the initial mean (default zeros; a warm start passes :func:`shift_plan`).
             init_std: scalar or (T, D) initial std (default ``config.init_std``).
+            stop: checked before every iteration after the first; True ends the optimisation
+                there. A cost callable that raises :class:`PlanningStopped` ends it at once
+                (the unfinished iteration is dropped). ``len(result.iteration_costs)`` says
+                how many iterations finished.
 
         Returns:
             A :class:`CEMResult`.
+
+        Raises:
+            PlanningStopped: raised by the cost callable during the first iteration.
         """
         cfg = self.config
         shape = (horizon, dim)
@@ -215,7 +231,9 @@ class CEM:
         std = std0.reshape(-1).copy()  # (T*D,)
         best, best_cost, history, evals = mean.reshape(shape).copy(), math.inf, [], 0
         top, top_costs = np.empty((0, *shape)), np.empty(0)
-        for _ in range(cfg.iterations):
+        for it in range(cfg.iterations):
+            if it > 0 and stop is not None and stop():
+                break
             z = self._standard_noise(cfg.samples, horizon, dim)  # (N, T*D)
             if cfg.covariance == "full":
                 chol = _cholesky(cov)
@@ -223,7 +241,12 @@ class CEM:
             else:
                 x = mean + z * std
             x = np.clip(x.reshape(cfg.samples, *shape), lo, hi)  # (N, T, D)
-            costs = np.asarray(cost_fn(x), dtype=float).reshape(-1)
+            try:
+                costs = np.asarray(cost_fn(x), dtype=float).reshape(-1)
+            except PlanningStopped:
+                if it == 0:
+                    raise
+                break
             if costs.shape[0] != cfg.samples:
                 raise ConfigError(f"the cost callable returned {costs.shape[0]} costs for {cfg.samples} samples")
             costs = np.where(np.isfinite(costs), costs, math.inf)

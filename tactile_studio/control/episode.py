@@ -177,9 +177,39 @@ class RigSession:
 Progress = Callable[[int, ControlStep, np.ndarray], None]  # (step, answer, frame before it)
 
 
+class _PlanningAhead:
+    """``with`` block: ``plan_ahead(action, arrived)`` runs in a worker thread while the block
+    moves the stage and reads the frame; leaving the block sets ``arrived`` and waits for the
+    worker (which stops at its next rollout). A worker that fails is logged and forgotten:
+    the next step then plans from the real frame alone."""
+
+    def __init__(self, plan_ahead, action_mm, bounds_mm):
+        self._plan_ahead, self._worker = plan_ahead, None
+        self._action = np.clip(np.asarray(action_mm, dtype=float).reshape(3), -bounds_mm, bounds_mm)
+        self.arrived = threading.Event()
+
+    def _run(self) -> None:
+        try:
+            self._plan_ahead(self._action, self.arrived)
+        except Exception:  # noqa: BLE001 - a failed speculation costs only its time
+            log.warning("planning ahead failed; the next step plans from the real frame", exc_info=True)
+
+    def __enter__(self) -> _PlanningAhead:
+        if self._plan_ahead is not None:
+            self._worker = threading.Thread(target=self._run, name="plan-ahead", daemon=True)
+            self._worker.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.arrived.set()
+        if self._worker is not None:
+            self._worker.join()
+
+
 def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: RunConfig | None = None,
                 rng: np.random.Generator, goal_truth: dict | None = None, progress: Progress | None = None,
-                cancel: threading.Event | None = None, lift: bool = True) -> RunRecord:
+                cancel: threading.Event | None = None, lift: bool = True,
+                pipelined: bool | None = None) -> RunRecord:
     """Start the rig, then let ``controller`` act for ``config.steps`` steps toward ``goal``.
 
     Args:
@@ -194,6 +224,11 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
             (the controller's answer in flight is dropped); the sensor is lifted (unless the
             stage is stopped) and the record of the steps so far says ``cancelled``.
         lift: lift the sensor off after the final frame.
+        pipelined: while each action executes, let the controller plan the next step from its
+            prediction of the coming frame (``controller.plan_ahead``, in a worker thread); the
+            next step corrects that plan with the real frame as soon as it arrives. None: where
+            moves take wall-clock time (``rig.moves_take_time``: hardware, the studio's simulator);
+            a controller without ``plan_ahead`` runs unpipelined.
 
     A STOP (the stage locked) or an alarm during a step ends the run there too: the record
     says ``stopped`` and why, and the stage is left where it stopped. Any other error during a
@@ -208,7 +243,7 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
     cfg = config or RunConfig()
     session = RigSession(rig, cfg, cancel=cancel)
     frames, natives, positions, truths, forces = [], [], [], [], []
-    executed_all, commanded_all, answers, edge_clips = [], [], [], []
+    executed_all, commanded_all, answers, edge_clips, timings = [], [], [], [], []
 
     def observe() -> np.ndarray:  # all or nothing: a failure part-way leaves the lists as they were
         frame = rig.sensor.read()
@@ -235,16 +270,25 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         if isinstance(exc, _Cancelled):
             raise RunCancelled("cancelled before the run started") from None
         raise
+    if pipelined is None:
+        pipelined = rig.moves_take_time
+    plan_ahead = getattr(controller, "plan_ahead", None) if pipelined else None
     executed, cancelled, stopped, failed = None, False, None, None
     for step in range(cfg.steps):
         if cancel is not None and cancel.is_set():
             cancelled = True
             break
         try:
+            t_step = time.perf_counter()
             answer = controller.act(Observation(frame=frame, executed_mm=executed, position_mm=positions[-1],
                                                 step=step))
-            executed = session.move(answer.action_mm)
-            before, frame = frame, observe()
+            t_move = time.perf_counter()
+            last = step == cfg.steps - 1  # nothing to plan after the last step
+            with _PlanningAhead(None if last else plan_ahead, answer.action_mm, session.cfg.bounds_mm):
+                executed = session.move(answer.action_mm)
+                before, frame = frame, observe()
+                move_s = time.perf_counter() - t_move
+            step_s = time.perf_counter() - t_step
         except _Cancelled:  # cancelled while the controller was deciding: its answer is dropped
             cancelled = True
             break
@@ -258,6 +302,7 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         commanded_all.append(np.asarray(answer.action_mm, dtype=np.float32).reshape(3))
         executed_all.append(executed.astype(np.float32))
         edge_clips.append(np.asarray(session.edge_clip_mm, dtype=np.float32))
+        timings.append((move_s, step_s))
         answers.append(answer)
         if progress is not None:
             progress(step, answer, before)
@@ -270,13 +315,15 @@ def run_episode(rig: Rig, controller: Controller, goal: np.ndarray, *, config: R
         end_mm = np.asarray(session.stage.position_mm, dtype=float)
     arrays = _arrays(frames, natives, positions, truths, forces, executed_all, commanded_all, answers)
     arrays["edge_clip_mm"] = np.asarray(edge_clips, dtype=np.float32).reshape(len(answers), 3)
+    arrays["move_s"], arrays["step_s"] = np.asarray(timings, dtype=np.float64).reshape(len(answers), 2).T.copy()
     goal_model = to_model_image(np.asarray(goal), MODEL_SIZE)
     metrics = final_metrics(goal, frames[-1], goal_truth, final_truth)
     metrics["start"] = start_metrics(goal, frames[0], goal_truth, truths[0], positions[0])
     metrics["edge_held"] = edge_held(arrays["edge_clip_mm"])
     replan = arrays["replan_s"][arrays["planned"]] if arrays["planned"].any() else arrays["replan_s"]
     info = {"run_s": time.perf_counter() - t_start, "cancelled": cancelled, "config": asdict(cfg),
-            "replan_s_median": float(np.median(replan)) if replan.size else None}
+            "replan_s_median": float(np.median(replan)) if replan.size else None,
+            "pipelined": plan_ahead is not None}
     if stopped is not None:
         info["stopped"] = stopped
     if failed is not None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 
 from tactile_studio.control import MPC_PAPER, ControlStep, Observation
-from tactile_studio.control.cem import CEM, CEMConfig, shift_plan
+from tactile_studio.control.cem import CEM, CEMConfig, PlanningStopped, shift_plan
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import MODEL_SIZE
 from tactile_studio.rig.images import to_model_image
@@ -140,6 +141,39 @@ def frame_weights(horizon: int, last_frame_weight: float) -> np.ndarray:
     return w
 
 
+AHEAD_SLICE = 25  # plans per rollout while planning ahead (100 in one rollout: ~0.1 s on one core)
+
+
+@dataclass
+class _Search:
+    """What one search (CEM, then the refinement) found.
+
+    ``best``: the lowest-cost plan seen (normalised, (blocks, 3)), its cost and predicted
+    frames; ``top``: (K, blocks, 3) the best plans, refined ones first; ``mean``, ``std``:
+    CEM's final distribution; ``iterations``, ``refined``: the CEM iterations and refinement
+    steps that finished.
+    """
+
+    best: dict
+    cem_cost: float
+    top: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    iterations: int
+    refined: int
+    iteration_costs: list[float]
+    evaluations: int
+
+
+@dataclass
+class _Speculation:
+    """A search :meth:`TactileMPC.plan_ahead` ran from a predicted frame, for control step ``step``."""
+
+    step: int
+    search: _Search
+    seconds: float
+
+
 class TactileMPC:
     """The deep tactile MPC controller.
 
@@ -175,6 +209,11 @@ class TactileMPC:
         self._actions: list[np.ndarray] = []  # executed actions between the frames, (3,) mm
         self._prev_mean: np.ndarray | None = None  # (blocks, 3) normalised
         self._offset: torch.Tensor | None = None  # (3, h, w): offset_correction's frame offset
+        # Planning ahead (plan_ahead) needs a model that predicts from frames; the oracle's
+        # simulator reads the rig's state instead, which is moving while the next step is planned.
+        self.pipelines = bool(getattr(predictor, "predicts_from_frames", True))
+        self._speculation: _Speculation | None = None
+        self._step_acted = -1  # the step of the newest observation act() was given
 
     # ------------------------------------------------------------------ state
     def reset(self, goal: np.ndarray, background: np.ndarray | None = None) -> None:
@@ -185,6 +224,7 @@ class TactileMPC:
         with torch.no_grad():
             self._goal = self.predictor.to_model_images(goal[None]).float()  # (1, 3, h, w)
         self._frames, self._actions, self._prev_mean, self._offset = [], [], None, None
+        self._speculation, self._step_acted = None, -1
 
     def _observe(self, obs: Observation) -> None:
         frame = to_model_image(np.asarray(obs.frame), MODEL_SIZE).astype(np.float32) / 255.0
@@ -202,9 +242,12 @@ class TactileMPC:
         Before C real frames exist, the earliest frame is repeated with zero actions
         between the copies (a still sensor sees a still image).
         """
+        return self._context_of(self._frames, self._actions)
+
+    def _context_of(self, frames: list[np.ndarray], actions: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         c = self.context_frames
-        frames = [self._frames[0]] * (c - len(self._frames)) + self._frames
-        actions = [np.zeros(3)] * (c - 1 - len(self._actions)) + self._actions
+        frames = [frames[0]] * (c - len(frames)) + list(frames)
+        actions = [np.zeros(3)] * (c - 1 - len(actions)) + list(actions)
         ctx = torch.from_numpy(np.stack(frames)[None].astype(np.float32))  # (1, C, 3, 48, 64)
         past = torch.from_numpy(np.asarray(actions, dtype=np.float32).reshape(1, c - 1, 3))  # (1, C-1, 3)
         return ctx, past
@@ -219,50 +262,164 @@ class TactileMPC:
         return np.repeat(mm, self.config.action_repeat, axis=1)  # (N, H, 3)
 
     def act(self, obs: Observation) -> ControlStep:
-        """Plan from the newest observation and return the first action of the best plan."""
+        """Plan from the newest observation and return the first action of the best plan.
+
+        After :meth:`plan_ahead` planned this step from a predicted frame, the plan is corrected
+        with the real one instead (see there): the same budget, only what was left of it is
+        spent now.
+        """
         if self._goal is None:
             raise ConfigError("TactileMPC.act() before reset(goal)")
         self._observe(obs)
+        self._step_acted = obs.step
+        speculation, self._speculation = self._speculation, None
         if self.config.zero_first_action and obs.step == 0:
             return ControlStep(action_mm=np.zeros(3), info={"zero_first_action": True})
         t0 = time.perf_counter()
-        best = {"cost": np.inf, "frames": None, "plan": None}
-        bound = self.bounds_mm / self.std_mm  # (3,) normalised
         with torch.no_grad():
             ctx, past = self.context()
             device = self._goal.device
             state = self.predictor.encode_context(ctx.to(device), past.to(device))
             self._offset = self._frame_offset(state, obs) if self.config.offset_correction else None
+        if speculation is not None and speculation.step == obs.step:
+            return self._corrected(state, speculation, t0)
+        init = self._prev_mean if self.config.warm_start else None  # already moved one step on
+        search = self._search(state, init_mean=init)
+        self._prev_mean = self._shift_fraction(search.mean)
+        return self._answer(search, time.perf_counter() - t0)
 
-            def cost_fn(normalised: np.ndarray) -> np.ndarray:
-                costs, frames = self._costs(state, torch.from_numpy(normalised.astype(np.float32)).to(device))
-                costs = costs.cpu().numpy().astype(float)  # (N,)
-                i = int(np.argmin(costs))
-                if costs[i] < best["cost"]:  # keep the frames of the best sample seen: no extra rollout
-                    best.update(cost=float(costs[i]), frames=frames[i].clone(), plan=normalised[i].copy())
-                return costs
+    # ------------------------------------------------------------------ pipelining
+    def plan_ahead(self, action_mm, arrived: threading.Event) -> None:
+        """Plan the next step while ``action_mm`` executes (the runner calls it in a worker thread).
 
-            init = None
-            if self.config.warm_start and self._prev_mean is not None:
-                init = self._prev_mean  # already moved one step on (see _shift_fraction)
-            result = self.planner.optimize(cost_fn, horizon=self.blocks, dim=3, lower=-bound, upper=bound,
-                                           init_mean=init)
+        The model predicts the frame ``action_mm`` leads to, and the search runs from a context
+        ending in that frame, as if it had been seen. It stops at the next rollout once
+        ``arrived`` is set (the real frame is there), keeping what its finished CEM iterations
+        and refinement steps found. The next :meth:`act` then re-scores those plans with the
+        real frame and spends the rest of the budget (the CEM iterations and refinement steps
+        not finished here) from the real frame. A model that cannot predict from frames (the
+        oracle's simulator) does not plan ahead.
+        """
+        self._speculation = None
+        if not self.pipelines or self._goal is None or not self._frames:
+            return
+        t0 = time.perf_counter()
+        action = np.asarray(action_mm, dtype=float).reshape(3)
+        with torch.no_grad():
+            ctx, past = self.context()
+            device = self._goal.device
+            state = self.predictor.encode_context(ctx.to(device), past.to(device))
+            step = torch.from_numpy(action.astype(np.float32)).to(device).view(1, 1, 3)
+            predicted = self.predictor.rollout(state, step)[0, 0].clamp(0, 1)[None]  # (1, 3, h, w)
+            predicted = torch.nn.functional.interpolate(predicted, size=MODEL_SIZE, mode="nearest")[0]
+            frames = (self._frames + [predicted.cpu().numpy().astype(np.float32)])[-self.context_frames:]
+            actions = (self._actions + [action])[-(self.context_frames - 1):] if self.context_frames > 1 else []
+            ctx, past = self._context_of(frames, actions)
+            ahead = self.predictor.encode_context(ctx.to(device), past.to(device))
+        init = self._prev_mean if self.config.warm_start else None
+        try:
+            search = self._search(ahead, init_mean=init, stop=arrived.is_set)
+        except PlanningStopped:  # the real frame came before one CEM iteration finished
+            return
+        self._speculation = _Speculation(step=self._step_acted + 1, search=search,
+                                         seconds=time.perf_counter() - t0)
+
+    def _corrected(self, state: dict, speculation: _Speculation, t0: float) -> ControlStep:
+        """The step :meth:`plan_ahead` planned, corrected with the real frame (``state``)."""
+        cfg, ahead = self.config, speculation.search
+        candidates = np.concatenate([ahead.top, ahead.mean[None]])  # (K, blocks, 3) normalised
+        left = cfg.cem.iterations - ahead.iterations
+        search = self._search(state, candidates=candidates, init_mean=ahead.mean, init_std=ahead.std,
+                              iterations=left, refine_steps=cfg.refine_steps - ahead.refined)
+        self._prev_mean = self._shift_fraction(search.mean)
+        answer = self._answer(search, time.perf_counter() - t0)
+        answer.info.update(pipelined=True, ahead_s=speculation.seconds, ahead_iterations=ahead.iterations,
+                           ahead_refined=ahead.refined, cem_costs=ahead.iteration_costs + search.iteration_costs,
+                           evaluations=ahead.evaluations + search.evaluations)
+        return answer
+
+    # ------------------------------------------------------------------ the search
+    def _search(self, state: dict, *, candidates: np.ndarray | None = None, init_mean: np.ndarray | None = None,
+                init_std: np.ndarray | None = None, iterations: int | None = None, refine_steps: int | None = None,
+                stop=None) -> _Search:
+        """CEM, then the gradient refinement, from ``state``: the planner's whole search.
+
+        Args:
+            candidates: (K, blocks, 3) plans scored first, in one batch (a correction's plans).
+            init_mean, init_std: CEM's start (default: zeros and the config's std).
+            iterations: CEM iterations (default: the config's; 0: none).
+            refine_steps: refinement steps (default: the config's).
+            stop: checked before every rollout; True raises :class:`PlanningStopped` inside CEM
+                (it keeps its finished iterations) and ends the refinement.
+        """
+        cfg = self.config
+        iterations = cfg.cem.iterations if iterations is None else iterations
+        refine_steps = cfg.refine_steps if refine_steps is None else refine_steps
+        best = {"cost": np.inf, "frames": None, "plan": None}
+        bound = self.bounds_mm / self.std_mm  # (3,) normalised
+        device = self._goal.device
+        pool, pool_costs = np.empty((0, self.blocks, 3)), np.empty(0)
+
+        def cost_fn(normalised: np.ndarray) -> np.ndarray:
+            # Planning ahead checks for the real frame between slices of AHEAD_SLICE plans, so
+            # that it stops within a fraction of a rollout of it arriving.
+            parts = [normalised] if stop is None else np.array_split(normalised, -(-len(normalised) // AHEAD_SLICE))
+            scored = []
+            for part in parts:
+                if stop is not None and stop():
+                    raise PlanningStopped
+                scored.append(self._costs(state, torch.from_numpy(part.astype(np.float32)).to(device)))
+            costs = torch.cat([c for c, _ in scored]) if len(scored) > 1 else scored[0][0]
+            frames = torch.cat([f for _, f in scored]) if len(scored) > 1 else scored[0][1]
+            costs = costs.cpu().numpy().astype(float)  # (N,)
+            i = int(np.argmin(costs))
+            if costs[i] < best["cost"]:  # keep the frames of the best sample seen: no extra rollout
+                best.update(cost=float(costs[i]), frames=frames[i].clone(), plan=normalised[i].copy())
+            return costs
+
+        with torch.no_grad():
+            if candidates is not None:
+                pool = np.clip(np.asarray(candidates, dtype=float), -bound, bound)
+                pool_costs = cost_fn(pool)
+            if iterations:
+                planner = self.planner if iterations == cfg.cem.iterations else CEM(
+                    dataclasses.replace(cfg.cem, iterations=iterations), self.planner.rng)
+                result = planner.optimize(cost_fn, horizon=self.blocks, dim=3, lower=-bound, upper=bound,
+                                          init_mean=init_mean, init_std=init_std)
+                pool = np.concatenate([pool, result.top])
+                pool_costs = np.concatenate([pool_costs, result.top_costs])
+                mean, std, history, evals = result.mean, result.std, result.iteration_costs, result.evaluations
+            else:
+                mean = np.zeros((self.blocks, 3)) if init_mean is None else np.asarray(init_mean, dtype=float)
+                std = np.full((self.blocks, 3), cfg.cem.init_std) if init_std is None else np.asarray(init_std)
+                history, evals = [], 0
+        evals += 0 if candidates is None else len(candidates)
         if best["plan"] is None:  # no sample had a finite cost: NaN weights, or a model that diverged
             raise RecordingError("the model's predictions are not finite (NaN or infinite costs for every "
-                                 f"one of {result.evaluations} plans): its weights are broken; retrain it or "
+                                 f"one of {max(evals, 1)} plans): its weights are broken; retrain it or "
                                  "choose another --model")
-        cem_cost = float(result.best_cost)
-        if self.config.refine_steps:
-            self._refine(state, result.top[: self.config.refine_top], bound, best)
-        self._prev_mean = self._shift_fraction(result.mean)
+        cem_cost = float(best["cost"])
+        order = np.argsort(pool_costs, kind="stable")[: cfg.cem.elites]
+        top = pool[order]
+        refined = 0
+        if refine_steps > 0:
+            polished, refined = self._refine(state, top[: cfg.refine_top], bound, best, steps=refine_steps, stop=stop)
+            if refined:
+                top = np.concatenate([polished, top])
+        return _Search(best=best, cem_cost=cem_cost, top=top, mean=mean, std=std, iterations=len(history),
+                       refined=refined, iteration_costs=history, evaluations=evals)
+
+    def _answer(self, search: _Search, seconds: float) -> ControlStep:
+        """The control step of a finished search: its best plan's first action."""
+        best = search.best
         plan_mm = self.to_steps_mm(best["plan"][None])[0]  # (H, 3)
         predicted = None
         if best["frames"] is not None:
             predicted = (best["frames"].clamp(0, 1).permute(0, 2, 3, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         return ControlStep(action_mm=plan_mm[0].copy(), plan_mm=plan_mm, predicted=predicted,
-                           cost=float(best["cost"]), replan_s=time.perf_counter() - t0,
-                           info={"cem_costs": result.iteration_costs, "cem_cost": cem_cost,
-                                 "evaluations": result.evaluations})
+                           cost=float(best["cost"]), replan_s=seconds,
+                           info={"cem_costs": search.iteration_costs, "cem_cost": search.cem_cost,
+                                 "evaluations": search.evaluations})
 
     def _frame_offset(self, state, obs: Observation) -> torch.Tensor:
         """(3, h, w): the frame now minus the model's prediction of the next frame after a zero
@@ -295,8 +452,11 @@ class TactileMPC:
             cost = cost + self.config.action_penalty * (normalised ** 2).sum(dim=(1, 2))
         return cost, frames
 
-    def _refine(self, state: dict, starts: np.ndarray, bound: np.ndarray, best: dict) -> None:
-        """Polish ``starts`` (K, blocks, 3) by Adam on the cost through the predictor; update ``best``.
+    def _refine(self, state: dict, starts: np.ndarray, bound: np.ndarray, best: dict, *, steps: int,
+                stop=None) -> tuple[np.ndarray, int]:
+        """Polish ``starts`` (K, blocks, 3) by ``steps`` Adam steps on the cost through the predictor;
+        update ``best``. Returns the polished plans and how many steps were taken (fewer once
+        ``stop()`` is True).
 
         The predictor's weights are not touched (gradients are taken for the plans only), and
         plans are kept inside the bounds after every step.
@@ -305,21 +465,26 @@ class TactileMPC:
         lim = torch.from_numpy(bound.astype(np.float32)).to(device)
         x = torch.from_numpy(starts.astype(np.float32)).to(device).requires_grad_(True)
         opt = torch.optim.Adam([x], lr=self.config.refine_lr)
-        for k in range(self.config.refine_steps + 1):
+        done = 0
+        for k in range(steps + 1):
+            if stop is not None and stop():
+                break
             with torch.enable_grad():
                 costs, frames = self._costs(state, x)
                 i = int(torch.argmin(costs))
                 if float(costs[i].detach()) < best["cost"]:
                     best.update(cost=float(costs[i].detach()), frames=frames[i].detach().clone(),
                                 plan=x[i].detach().cpu().numpy().astype(float))
-                if k == self.config.refine_steps:
+                if k == steps:
                     break
                 (grad,) = torch.autograd.grad(costs.sum(), x)
             opt.zero_grad()
             x.grad = grad
             opt.step()
+            done = k + 1
             with torch.no_grad():
                 x.copy_(torch.maximum(torch.minimum(x, lim), -lim))
+        return x.detach().cpu().numpy().astype(float), done
 
     def _shift_fraction(self, mean: np.ndarray) -> np.ndarray:
         """The mean as it would look one step later, at block resolution.

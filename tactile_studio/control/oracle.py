@@ -42,6 +42,7 @@ class SimulatorModel:
     """
 
     context_frames = 1  # the simulator's state is the context: the frames are not needed
+    predicts_from_frames = False  # so MPC cannot plan ahead from a predicted frame with it
 
     def __init__(self, rig, *, bounds_mm=None, seed: int = 0):
         if not getattr(rig, "is_simulated", False) or not hasattr(rig, "sim_state"):

@@ -13,7 +13,9 @@ known), and how it is written and read back. A run directory, written whole or n
                     replan_s (N,), planned (N,) bool (the step ran the planner),
                     truth_centroid_mm (N+1, 2) NaN = none, force_n (N+1,) NaN = unknown,
                     edge_clip_mm (N, 3) what the travel box cut off each action's target
-                    (runs before issue 25 lack it),
+                    (runs before issue 25 lack it), move_s (N,) the seconds each move and
+                    the frame after it took, step_s (N,) each whole step's (runs before issue
+                    26 lack both),
                     MPC only: plans_mm (N, H, 3) NaN = no plan, predictions (N, H, h, w, 3) uint8
 
 Files go through the leaves :mod:`tactile_studio.fileio` and :mod:`tactile_studio.imageio`.

@@ -83,6 +83,9 @@ CONFIGS = {
     "tiny": PredictorConfig(name="tiny", channels=(4, 8, 8), hidden=32, action_embed=8),
     # fast, warping the last real frame by a cumulative flow (issue 16: the die's predictions blur).
     "sharp": PredictorConfig(name="sharp", sharp_warp=True),
+    # fast, predicting at the recorded 48x64 (issue 26: at 24x32 even the true frames show the
+    # die's new face to the study's reader only a third of the time, at 48x64 0.71).
+    "full": PredictorConfig(name="full", model_size=(48, 64)),
 }
 
 

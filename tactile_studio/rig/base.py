@@ -311,6 +311,12 @@ class Rig:
     def is_simulated(self) -> bool:
         return False
 
+    @property
+    def moves_take_time(self) -> bool:
+        """Whether a move takes the stage's wall-clock time (hardware; a simulator in real time):
+        then a run plans the next step while the stage moves (``run_episode(pipelined=...)``)."""
+        return True
+
     def force_n(self) -> float | None:
         """The load cell's total normal force, N, where the rig has one (else None)."""
         return None

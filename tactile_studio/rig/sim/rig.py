@@ -144,6 +144,11 @@ class SimRig(Rig):
     def is_simulated(self) -> bool:
         return True
 
+    @property
+    def moves_take_time(self) -> bool:
+        """Only in real time (the studio's simulator): else a move is computed in milliseconds."""
+        return bool(self.world.config.realtime)
+
     def force_n(self) -> float:
         """The simulated load cell (the gel pad's spring force), N."""
         with self.world.lock:
