@@ -10,7 +10,7 @@ import torch
 
 from tactile_studio.control import Observation
 from tactile_studio.control.cem import CEMConfig
-from tactile_studio.control.centroid import CentroidController, CentroidConfig
+from tactile_studio.control.centroid import CentroidConfig, CentroidController
 from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
 from tactile_studio.rig import open_rig

@@ -223,7 +223,7 @@ def lift_goals_markdown(all_results: list[dict]) -> str | None:
                 parts.append(f"{LABELS[name]} lifted and pressed again in {g['lifted_and_pressed']}{reached}")
         if parts:
             goals = next(c["lift_goals"]["goals"] for c in r["controllers"].values() if c.get("lift_goals"))
-            lines.append(f"{task_spec(r['task']).label}, the {goals} goals that took a lift: " + "; ".join(parts) + ".")
+            lines.append(f"{r['task'].capitalize()}, the {goals} goals that took a lift: " + "; ".join(parts) + ".")
     return "\n".join(lines) if lines else None
 
 

@@ -1,0 +1,94 @@
+"""A plan that lifts off and presses again (issue 26): the planner finds it when the predicted frames
+reward it, and the runner executes it on the stick within the force limit and the travel box."""
+
+import numpy as np
+import torch
+
+from tactile_studio.bench.trials import lifted_and_pressed
+from tactile_studio.control.cem import CEMConfig
+from tactile_studio.control.episode import RunConfig, run_episode
+from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.rig import open_rig
+
+
+class LiftPredictor:
+    """In contact, predicts the goal image where a plan's first step rises ``rise_mm`` and a later
+    one is back down where it began; off the object, once it has come down ``press_mm``; else the
+    frame now: only a lift and a press reach the goal."""
+
+    context_frames = 2
+    model_size = (24, 32)
+    task = "stick"
+
+    def __init__(self, goal: np.ndarray, background: np.ndarray, rise_mm: float = 2.0, press_mm: float = 2.5):
+        self.action_std_mm = np.array([3.5, 3.5, 3.5])
+        self.action_bounds_mm = np.array([6.0, 6.0, 6.0])
+        self.goal = self.to_model_images(goal[None])
+        self.background = self.to_model_images(background[None])
+        self.rise_mm, self.press_mm = rise_mm, press_mm
+
+    def to_model_images(self, images) -> torch.Tensor:
+        x = torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2).float() / 255.0
+        return torch.nn.functional.interpolate(x, size=self.model_size, mode="area")
+
+    def encode_context(self, context, past):
+        return torch.nn.functional.interpolate(context[:, -1], size=self.model_size, mode="area")
+
+    def rollout(self, state, actions):
+        z = torch.cumsum(actions[..., 2], dim=1)  # (B, T) height above where the plan began
+        if float((state - self.background).abs().mean()) > 0.01:  # touching: lift, then come back
+            reached = (z[:, :1] >= self.rise_mm) & (z <= 0.0)
+        else:  # off the object: press again
+            reached = z <= -self.press_mm
+        reached = reached.float()[..., None, None, None]  # (B, T, 1, 1, 1)
+        now = state[:, None].expand(actions.shape[0], actions.shape[1], -1, -1, -1)
+        return reached * self.goal[:, None] + (1 - reached) * now
+
+
+def test_a_planned_lift_is_executed_within_the_force_limit_and_the_travel_box():
+    cfg = RunConfig(steps=8)
+    with open_rig("sim:stick", seed=0) as rig:
+        rig.reset(np.random.default_rng(1))
+        rig.press(1.0)
+        rig.stage.move_by(2.0, 0.0, 0.0)  # the goal: the stick deflected
+        goal = rig.sensor.read()
+        predictor = LiftPredictor(goal, rig.sensor.background())
+        mpc = TactileMPC(predictor, MPCConfig(cem=CEMConfig(samples=200)), rng=np.random.default_rng(0))
+        plans = []
+        record = run_episode(rig, mpc, goal, config=cfg, rng=np.random.default_rng(2),
+                             progress=lambda step, answer, before: plans.append(answer.plan_mm))
+        limits = rig.stage.limits
+    planned = [p for p in plans if p is not None]
+    assert any(p[0, 2] >= 2.0 for p in planned)  # the planner chose lifts
+    positions = record.arrays["positions_mm"]
+    assert np.all(positions[:, 0] >= limits.x_mm[0]) and np.all(positions[:, 0] <= limits.x_mm[1])
+    assert np.all(positions[:, 1] >= limits.y_mm[0]) and np.all(positions[:, 1] <= limits.y_mm[1])
+    assert np.all(positions[:, 2] >= limits.z_mm[0]) and np.all(positions[:, 2] <= limits.z_mm[1])
+    protocol = cfg.for_task("stick")
+    assert np.nanmax(record.arrays["force_n"]) <= protocol.max_force_n + 1e-6
+    # the run left the stick and pressed it again, and never rose past the ceiling above first
+    # contact (which lies at most the deepest start press above the first position)
+    assert lifted_and_pressed(record.arrays["truth_centroid_mm"])
+    ceiling = positions[0, 2] + protocol.press_depth_mm[1] + protocol.ceiling_mm
+    assert positions[:, 2].max() <= ceiling + 1e-6
+
+
+def test_lift_and_press_is_read_from_the_contact_of_each_frame():
+    nan = [np.nan, np.nan]
+    assert lifted_and_pressed(np.array([[0, 0], nan, [1, 1]], dtype=float))
+    assert not lifted_and_pressed(np.array([[0, 0], [1, 1], nan], dtype=float))  # lifted and lost
+    assert not lifted_and_pressed(np.array([[0, 0], [1, 1]], dtype=float))  # never lifted
+    assert lifted_and_pressed(np.array([nan, [0, 0], nan, nan, [2, 2]], dtype=float))
+
+
+def test_table_1_reports_the_goals_that_took_a_lift():
+    from tactile_studio.bench.table1 import _lift_goals, lift_goals_markdown
+
+    eps = [{"goal_lifts": True, "lifted_and_pressed": True, "deflection_err_deg": 2.0},
+           {"goal_lifts": True, "lifted_and_pressed": False, "deflection_err_deg": 9.0},
+           {"goal_lifts": False, "lifted_and_pressed": True, "deflection_err_deg": 1.0}]
+    summary = _lift_goals(eps)
+    assert summary == {"goals": 2, "lifted_and_pressed": 1, "deflection_reached": 1}
+    assert _lift_goals([{"goal_lifts": False}]) is None
+    line = lift_goals_markdown([{"task": "stick", "controllers": {"mpc": {"lift_goals": summary}}}])
+    assert line.startswith("Stick, the 2 goals that took a lift:") and "pressed again in 1" in line
