@@ -2,12 +2,15 @@
 reward it, and the runner executes it on the stick within the force limit and the travel box."""
 
 import numpy as np
+import pytest
 import torch
 
 from tactile_studio.bench.trials import lifted_and_pressed
+from tactile_studio.control import Observation
 from tactile_studio.control.cem import CEMConfig
 from tactile_studio.control.episode import RunConfig, run_episode
 from tactile_studio.control.mpc import MPCConfig, TactileMPC
+from tactile_studio.errors import ConfigError
 from tactile_studio.rig import open_rig
 
 
@@ -92,3 +95,42 @@ def test_table_1_reports_the_goals_that_took_a_lift():
     assert _lift_goals([{"goal_lifts": False}]) is None
     line = lift_goals_markdown([{"task": "stick", "controllers": {"mpc": {"lift_goals": summary}}}])
     assert line.startswith("Stick, the 2 goals that took a lift:") and "pressed again in 1" in line
+
+
+class AirPredictor(LiftPredictor):
+    """The frame now while the plan stays at or below where it began, the background above it."""
+
+    def rollout(self, state, actions):
+        up = (torch.cumsum(actions[..., 2], dim=1) > 0.5).float()[..., None, None, None]
+        now = state[:, None].expand(actions.shape[0], actions.shape[1], -1, -1, -1)
+        return up * self.background[:, None] + (1 - up) * now
+
+
+def test_off_contact_hold_scores_a_lifted_frame_as_holding_still():
+    def frame(col):
+        img = np.full((48, 64, 3), 90, np.uint8)
+        img[21:28, col - 3:col + 4] = 220
+        return img
+
+    background, now, goal = np.full((48, 64, 3), 90, np.uint8), frame(33), frame(36)  # near the goal
+    costs = {}
+    for mode in ("image", "hold"):
+        predictor = AirPredictor(goal, background)
+        mpc = TactileMPC(predictor, MPCConfig(off_contact=mode, zero_first_action=False),
+                         rng=np.random.default_rng(0))
+        mpc.reset(goal, background)
+        mpc.act(Observation(frame=now, step=0))  # sets the frame now (and its cost)
+        state = predictor.encode_context(*mpc.context())
+        hold = np.zeros((mpc.blocks, 3))
+        lift = hold.copy()
+        lift[0, 2], lift[1, 2] = 1.0, -1.0  # up off the object for a block, then back
+        stay_up = hold.copy()
+        stay_up[0, 2] = 1.0  # and never back: the last frame shows no contact
+        plans = torch.from_numpy(np.stack([hold, lift, stay_up]).astype(np.float32))
+        costs[mode] = mpc._costs(state, plans)[0].numpy()
+    assert costs["image"][1] > costs["image"][0] * 1.05  # the paper's cost: near the goal a lift costs more
+    assert costs["hold"][1] == pytest.approx(costs["hold"][0], rel=1e-6)  # held: as if it had stood still
+    assert costs["hold"][2] > costs["hold"][0] * 1.05  # ending off the object is scored by its image
+    with pytest.raises(ConfigError, match="background"):
+        TactileMPC(AirPredictor(goal, background), MPCConfig(off_contact="hold"),
+                   rng=np.random.default_rng(0)).reset(goal, None)

@@ -42,6 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the mpc_plus controller's control-effort penalty on squared normalised actions (default 1e-3)")
     p.add_argument("--no-offset-correction", action="store_true",
                    help="the mpc_plus controller without its output-disturbance (offset) correction")
+    p.add_argument("--off-contact", choices=("image", "hold"), default=None,
+                   help="how the mpc_plus controller scores predicted frames off the object: image (by their pixel "
+                        "error, the paper's cost) or hold (as the frame now: a lift is neither free nor forbidden)")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
     p.add_argument("--workers", type=int, default=None,
@@ -88,6 +91,8 @@ def _config(args: argparse.Namespace):
         plus["action_penalty"] = args.action_penalty
     if args.no_offset_correction:
         plus["offset_correction"] = False
+    if args.off_contact is not None:
+        plus["off_contact"] = args.off_contact
     controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
     return BenchConfig(task="ball", level=args.level, episodes=args.episodes, seed=args.seed, controllers=controllers,
                        run=RunConfig(steps=args.steps), mpc=mpc, plus=plus)

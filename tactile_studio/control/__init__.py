@@ -29,8 +29,10 @@ import numpy as np
 REFINE_STEPS = 20  # Adam steps polishing CEM's best plans (ball: 0.23 mm with CEM alone -> 0.09)
 ACTION_PENALTY = 1e-3  # control-effort penalty (ball, 10 held-out goals: 0.104 mm at 0 -> 0.058)
 OFFSET_CORRECTION = True  # output-disturbance correction (ball 0.058 -> 0.051, stick 0.45 -> 0.26)
-MPC_PLUS = {"refine_steps": REFINE_STEPS, "action_penalty": ACTION_PENALTY, "offset_correction": OFFSET_CORRECTION}
-MPC_PAPER = {"refine_steps": 0, "action_penalty": 0.0, "offset_correction": False}  # none of them
+OFF_CONTACT = "image"  # how predicted frames off the object are scored (MPCConfig.off_contact): as the paper
+MPC_PLUS = {"refine_steps": REFINE_STEPS, "action_penalty": ACTION_PENALTY, "offset_correction": OFFSET_CORRECTION,
+            "off_contact": OFF_CONTACT}
+MPC_PAPER = {"refine_steps": 0, "action_penalty": 0.0, "offset_correction": False, "off_contact": "image"}  # none of them
 
 
 @dataclass(frozen=True)

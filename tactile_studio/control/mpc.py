@@ -37,6 +37,7 @@ from tactile_studio.control import MPC_PAPER, ControlStep, Observation
 from tactile_studio.control.cem import CEM, CEMConfig, PlanningStopped, shift_plan
 from tactile_studio.errors import ConfigError, RecordingError
 from tactile_studio.rig.base import MODEL_SIZE
+from tactile_studio.rig.contact import ContactProtocol
 from tactile_studio.rig.images import to_model_image
 from tactile_studio.tasks import task_spec
 
@@ -94,6 +95,14 @@ class MPCConfig:
     # (the frame now - the model's prediction of it after a zero action) to every predicted
     # frame, so that a static error of the model (blur, a sub-pixel offset) is not planned away.
     offset_correction: bool = False
+    # How a predicted frame off the object is scored (not in the paper). "image": by its pixel
+    # MSE like any other (the paper's cost: a lift's frames, far from any pressed goal, make
+    # every lift expensive). "hold": a frame before the last that the model shows off the
+    # object (its change from the no-contact background under the contact test's
+    # CONTACT_DEVIATION) costs what the frame now costs, as if the finger had held still: a lift
+    # is neither free nor forbidden, and only what it leads to counts. The last frame is
+    # always scored by its image.
+    off_contact: str = "image"
 
     def __post_init__(self) -> None:
         if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
@@ -114,6 +123,8 @@ class MPCConfig:
                                   f" integer, got {v!r}")
         if not (isinstance(self.refine_lr, (int, float)) and self.refine_lr > 0):
             raise ConfigError(f"MPCConfig.refine_lr must be a positive number, got {self.refine_lr!r}")
+        if self.off_contact not in ("image", "hold"):
+            raise ConfigError(f"MPCConfig.off_contact must be 'image' or 'hold', got {self.off_contact!r}")
         if not (isinstance(self.action_penalty, (int, float)) and 0 <= self.action_penalty < float("inf")):
             raise ConfigError(f"MPCConfig.action_penalty must be a finite number >= 0, got {self.action_penalty!r}")
 
@@ -139,6 +150,20 @@ def frame_weights(horizon: int, last_frame_weight: float) -> np.ndarray:
     w = np.ones(horizon)
     w[-1] = last_frame_weight
     return w
+
+
+CONTACT_DEVIATION = ContactProtocol.contact_deviation  # levels: the contact test's image threshold
+
+
+def off_contact(frames: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """(N, H, 3, h, w) frames in [0, 1] -> (N, H) bool: the frame shows no contact.
+
+    The contact test's image measure (:func:`tactile_studio.rig.guard_config.deviation`) on the
+    model's frames: the largest channel's change from the background, its 99th percentile
+    under CONTACT_DEVIATION levels.
+    """
+    change = (frames - background[:, None]).abs().amax(dim=2).flatten(2) * 255.0  # (N, H, h*w)
+    return torch.quantile(change, 0.99, dim=2) < CONTACT_DEVIATION
 
 
 AHEAD_SLICE = 25  # plans per rollout while planning ahead (100 in one rollout: ~0.1 s on one core)
@@ -214,15 +239,22 @@ class TactileMPC:
         self.pipelines = bool(getattr(predictor, "predicts_from_frames", True))
         self._speculation: _Speculation | None = None
         self._step_acted = -1  # the step of the newest observation act() was given
+        self._background: torch.Tensor | None = None  # (1, 3, h, w) the no-contact frame
+        self._hold_cost: torch.Tensor | None = None  # off_contact="hold": the frame now's MSE to the goal
 
     # ------------------------------------------------------------------ state
     def reset(self, goal: np.ndarray, background: np.ndarray | None = None) -> None:
-        """Start a run toward ``goal`` (RGB uint8 (H, W, 3), any size). The background is unused."""
+        """Start a run toward ``goal`` (RGB uint8 (H, W, 3), any size). The no-contact
+        ``background`` is needed by ``off_contact="hold"`` only."""
         goal = np.asarray(goal)
         if goal.ndim != 3 or goal.shape[2] != 3 or goal.dtype != np.uint8:
             raise ConfigError(f"the goal must be an RGB uint8 image (H, W, 3), got {goal.dtype} {goal.shape}")
+        if self.config.off_contact == "hold" and background is None:
+            raise ConfigError("off_contact='hold' needs the sensor's no-contact background to tell a lifted frame")
         with torch.no_grad():
             self._goal = self.predictor.to_model_images(goal[None]).float()  # (1, 3, h, w)
+            self._background = None if background is None else \
+                self.predictor.to_model_images(np.asarray(background)[None]).float()
         self._frames, self._actions, self._prev_mean, self._offset = [], [], None, None
         self._speculation, self._step_acted = None, -1
 
@@ -281,6 +313,7 @@ class TactileMPC:
             device = self._goal.device
             state = self.predictor.encode_context(ctx.to(device), past.to(device))
             self._offset = self._frame_offset(state, obs) if self.config.offset_correction else None
+            self._hold_cost = self._cost_of_holding(ctx[0, -1].to(device))
         if speculation is not None and speculation.step == obs.step:
             return self._corrected(state, speculation, t0)
         init = self._prev_mean if self.config.warm_start else None  # already moved one step on
@@ -316,6 +349,7 @@ class TactileMPC:
             actions = (self._actions + [action])[-(self.context_frames - 1):] if self.context_frames > 1 else []
             ctx, past = self._context_of(frames, actions)
             ahead = self.predictor.encode_context(ctx.to(device), past.to(device))
+            self._hold_cost = self._cost_of_holding(ctx[0, -1].to(device))
         init = self._prev_mean if self.config.warm_start else None
         try:
             search = self._search(ahead, init_mean=init, stop=arrived.is_set)
@@ -421,6 +455,15 @@ class TactileMPC:
                            info={"cem_costs": search.iteration_costs, "cem_cost": search.cem_cost,
                                  "evaluations": search.evaluations})
 
+    def _cost_of_holding(self, frame: torch.Tensor) -> torch.Tensor | None:
+        """off_contact="hold": the MSE to the goal of ``frame`` (3, 48, 64), the frame now (with
+        the offset correction, as predicted frames are seen); else None."""
+        if self.config.off_contact != "hold":
+            return None
+        now = torch.nn.functional.interpolate(frame[None], size=tuple(self._goal.shape[-2:]), mode="area")[0]
+        seen = now if self._offset is None else now + self._offset
+        return ((seen - self._goal[0]) ** 2).mean()
+
     def _frame_offset(self, state, obs: Observation) -> torch.Tensor:
         """(3, h, w): the frame now minus the model's prediction of the next frame after a zero
         action (a still sensor sees a still image): the model's static error here."""
@@ -446,6 +489,10 @@ class TactileMPC:
         frames = torch.cat([self.predictor.rollout(state, chunk) for chunk in chunks])  # (N, H, 3, h, w)
         seen = frames if self._offset is None else frames + self._offset
         mse = ((seen - self._goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
+        if self.config.off_contact == "hold" and self._hold_cost is not None:
+            off = off_contact(frames, self._background)  # (N, H)
+            off[:, -1] = False  # the last frame is scored by its image
+            mse = torch.where(off, self._hold_cost, mse)
         weights = torch.from_numpy(self.weights.astype(np.float32)).to(mse.device)
         cost = (mse * weights).sum(dim=1)
         if self.config.action_penalty:
