@@ -45,6 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--off-contact", choices=("image", "hold"), default=None,
                    help="how the mpc_plus controller scores predicted frames off the object: image (by their pixel "
                         "error, the paper's cost) or hold (as the frame now: a lift is neither free nor forbidden)")
+    p.add_argument("--init-std-z", type=float, default=None,
+                   help="CEM's initial std of z actions, normalised (default: that of x and y, 0.5)")
     p.add_argument("--warm-start", action="store_true", help="iCEM warm start from the shifted previous plan")
     p.add_argument("--noise-beta", type=float, default=None, help="coloured CEM noise exponent (iCEM: 2-2.5)")
     p.add_argument("--workers", type=int, default=None,
@@ -82,7 +84,7 @@ def _config(args: argparse.Namespace):
     from tactile_studio.control.mpc import MPCConfig
 
     mpc = MPCConfig().overridden(
-        warm_start=args.warm_start or None,
+        warm_start=args.warm_start or None, init_std_z=args.init_std_z,
         cem={"samples": args.samples, "iterations": args.iterations, "noise_beta": args.noise_beta})
     plus = dict(MPC_PLUS)
     if args.refine_steps is not None:

@@ -103,6 +103,11 @@ class MPCConfig:
     # is neither free nor forbidden, and only what it leads to counts. The last frame is
     # always scored by its image.
     off_contact: str = "image"
+    # CEM's initial std of the z component, normalised units (None: cem.init_std, as x and y).
+    # The data's executed z actions have a small std (the stick's 0.88 mm: most are clipped to the
+    # window around contact), so at the shared 0.5 a sampled step moves 0.44 mm in z and a plan
+    # almost never rises the 1.5-3 mm a lift off the object takes.
+    init_std_z: float | None = None
 
     def __post_init__(self) -> None:
         if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
@@ -123,6 +128,8 @@ class MPCConfig:
                                   f" integer, got {v!r}")
         if not (isinstance(self.refine_lr, (int, float)) and self.refine_lr > 0):
             raise ConfigError(f"MPCConfig.refine_lr must be a positive number, got {self.refine_lr!r}")
+        if self.init_std_z is not None and not (isinstance(self.init_std_z, (int, float)) and self.init_std_z > 0):
+            raise ConfigError(f"MPCConfig.init_std_z must be a positive number or None, got {self.init_std_z!r}")
         if self.off_contact not in ("image", "hold"):
             raise ConfigError(f"MPCConfig.off_contact must be 'image' or 'hold', got {self.off_contact!r}")
         if not (isinstance(self.action_penalty, (int, float)) and 0 <= self.action_penalty < float("inf")):
@@ -389,6 +396,9 @@ class TactileMPC:
         cfg = self.config
         iterations = cfg.cem.iterations if iterations is None else iterations
         refine_steps = cfg.refine_steps if refine_steps is None else refine_steps
+        if init_std is None and cfg.init_std_z is not None:
+            init_std = np.full((self.blocks, 3), cfg.cem.init_std)
+            init_std[:, 2] = cfg.init_std_z
         best = {"cost": np.inf, "frames": None, "plan": None}
         bound = self.bounds_mm / self.std_mm  # (3,) normalised
         device = self._goal.device
