@@ -134,3 +134,29 @@ def test_off_contact_hold_scores_a_lifted_frame_as_holding_still():
     with pytest.raises(ConfigError, match="background"):
         TactileMPC(AirPredictor(goal, background), MPCConfig(off_contact="hold"),
                    rng=np.random.default_rng(0)).reset(goal, None)
+
+
+def test_far_from_the_goal_the_air_is_no_cheaper_than_holding_still_under_hold():
+    """The paper's cost has an air trap: far from the goal a frame with no contact (one imprint
+    missing) costs less than a wrong contact (two misplaced), so staying lifted looks best."""
+    def frame(col):
+        img = np.full((48, 64, 3), 90, np.uint8)
+        img[21:28, col - 3:col + 4] = 220
+        return img
+
+    background, now, goal = np.full((48, 64, 3), 90, np.uint8), frame(15), frame(45)  # far apart
+    costs = {}
+    for mode in ("image", "hold"):
+        predictor = AirPredictor(goal, background)
+        mpc = TactileMPC(predictor, MPCConfig(off_contact=mode, zero_first_action=False),
+                         rng=np.random.default_rng(0))
+        mpc.reset(goal, background)
+        mpc.act(Observation(frame=now, step=0))
+        state = predictor.encode_context(*mpc.context())
+        hold = np.zeros((mpc.blocks, 3))
+        stay_up = hold.copy()
+        stay_up[0, 2] = 1.0
+        plans = torch.from_numpy(np.stack([hold, stay_up]).astype(np.float32))
+        costs[mode] = mpc._costs(state, plans)[0].numpy()
+    assert costs["image"][1] < costs["image"][0] * 0.8  # the trap
+    assert costs["hold"][1] >= costs["hold"][0] * (1 - 1e-6)  # gone

@@ -96,12 +96,13 @@ class MPCConfig:
     # frame, so that a static error of the model (blur, a sub-pixel offset) is not planned away.
     offset_correction: bool = False
     # How a predicted frame off the object is scored (not in the paper). "image": by its pixel
-    # MSE like any other (the paper's cost: a lift's frames, far from any pressed goal, make
-    # every lift expensive). "hold": a frame before the last that the model shows off the
-    # object (its change from the no-contact background under the contact test's
-    # CONTACT_DEVIATION) costs what the frame now costs, as if the finger had held still: a lift
-    # is neither free nor forbidden, and only what it leads to counts. The last frame is
-    # always scored by its image.
+    # MSE like any other (the paper's cost). Near the goal that makes a lift expensive; far from
+    # it, the air is cheaper than a wrong contact (one imprint missing instead of two
+    # misplaced), and the oracle, a perfect model, lifts and stays up (docs/control.md). "hold":
+    # a frame before the last that the model shows off the object (its change from the
+    # no-contact background under the contact test's CONTACT_DEVIATION) costs what the frame now
+    # costs, as if the finger had held still, and a last frame off the object costs at least
+    # that: a lift is neither free nor forbidden, only where it lands counts.
     off_contact: str = "image"
     # CEM's initial std of the z component, normalised units (None: cem.init_std, as x and y).
     # The data's executed z actions have a small std (the stick's 0.88 mm: most are clipped to the
@@ -501,8 +502,9 @@ class TactileMPC:
         mse = ((seen - self._goal[:, None]) ** 2).mean(dim=(2, 3, 4))  # (N, H)
         if self.config.off_contact == "hold" and self._hold_cost is not None:
             off = off_contact(frames, self._background)  # (N, H)
-            off[:, -1] = False  # the last frame is scored by its image
-            mse = torch.where(off, self._hold_cost, mse)
+            held = torch.where(off[:, :-1], self._hold_cost, mse[:, :-1])  # before the last: as holding still
+            last = torch.where(off[:, -1], torch.maximum(mse[:, -1], self._hold_cost), mse[:, -1])  # never cheaper
+            mse = torch.cat([held, last[:, None]], dim=1)
         weights = torch.from_numpy(self.weights.astype(np.float32)).to(mse.device)
         cost = (mse * weights).sum(dim=1)
         if self.config.action_penalty:
