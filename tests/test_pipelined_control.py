@@ -181,3 +181,19 @@ def test_where_moves_are_instant_or_the_controller_cannot_plan_ahead_runs_are_se
     record = run_episode(rig, CentroidController(CentroidConfig()), goal, config=RunConfig(steps=2),
                          rng=np.random.default_rng(0))
     assert not record.info["pipelined"]
+
+
+def test_the_mpc_command_plans_ahead_on_request(tmp_path):
+    import json
+
+    import cv2
+
+    from tactile_studio.cli import main
+
+    goal = tmp_path / "goal.png"
+    cv2.imwrite(str(goal), np.full((48, 64, 3), 90, np.uint8))
+    argv = ["mpc", "--rig", "sim:ball", "--goal", str(goal), "--steps", "3", "--samples", "20", "--iterations", "2"]
+    for mode, expected in (("on", True), ("auto", False), ("off", False)):  # auto: the simulator moves in ms
+        out = tmp_path / mode
+        assert main([*argv, "--plan-ahead", mode, "--out", str(out)]) == 0
+        assert json.loads((out / "run.json").read_text())["info"]["pipelined"] is expected

@@ -61,6 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--action-penalty", type=float, default=None,
                    help="control-effort penalty on the plan's squared normalised actions (not in the paper)")
     p.add_argument("--warm-start", action="store_true", help="start CEM from the shifted previous plan (iCEM)")
+    p.add_argument("--plan-ahead", choices=("auto", "on", "off"), default="auto",
+                   help="plan the next step while the stage moves, corrected with the real frame when it arrives: "
+                        "auto (default) where moves take wall-clock time (hardware; not the simulator, which "
+                        "moves in milliseconds)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch intra-op threads (default: 1 on a machine with <= 2 cores, else half the cores)")
     p.add_argument("--seed", type=int, default=0)
@@ -142,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         with _ctrl_c_cancels(cancel):
             record: RunRecord = run_episode(rig, controller, goal, config=RunConfig(steps=args.steps),
                                             rng=np.random.default_rng([args.seed, 1]), progress=on_step,
-                                            cancel=cancel, goal_truth=goal_truth)
+                                            cancel=cancel, goal_truth=goal_truth,
+                                            pipelined={"auto": None, "on": True, "off": False}[args.plan_ahead])
     write_run(out, record)
     m = record.metrics
     replan = record.info.get("replan_s_median")

@@ -102,7 +102,8 @@ class MPCConfig:
     # a frame before the last that the model shows off the object (its change from the
     # no-contact background under the contact test's CONTACT_DEVIATION) costs what the frame now
     # costs, as if the finger had held still, and a last frame off the object costs at least
-    # that: a lift is neither free nor forbidden, only where it lands counts.
+    # that: a lift is neither free nor forbidden, only where it lands counts. (It does not free
+    # a finger already in the air: then the frame now is the air too; docs/control.md.)
     off_contact: str = "image"
     # CEM's initial std of the z component, normalised units (None: cem.init_std, as x and y).
     # The data's executed z actions have a small std (the stick's 0.88 mm: most are clipped to the
