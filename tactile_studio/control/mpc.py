@@ -335,12 +335,12 @@ class TactileMPC:
         """Plan the next step while ``action_mm`` executes (the runner calls it in a worker thread).
 
         The model predicts the frame ``action_mm`` leads to, and the search runs from a context
-        ending in that frame, as if it had been seen. It stops at the next rollout once
-        ``arrived`` is set (the real frame is there), keeping what its finished CEM iterations
-        and refinement steps found. The next :meth:`act` then re-scores those plans with the
-        real frame and spends the rest of the budget (the CEM iterations and refinement steps
-        not finished here) from the real frame. A model that cannot predict from frames (the
-        oracle's simulator) does not plan ahead.
+        ending in that frame, as if it had been seen. It stops before its next slice of
+        AHEAD_SLICE plans once ``arrived`` is set (the real frame is there), keeping what its
+        finished CEM iterations and refinement steps found. The next :meth:`act` then re-scores
+        those plans with the real frame and spends the rest of the budget (the CEM iterations
+        and refinement steps not finished here) from the real frame. A model that cannot
+        predict from frames (the oracle's simulator) does not plan ahead.
         """
         self._speculation = None
         if not self.pipelines or self._goal is None or not self._frames:
