@@ -133,7 +133,9 @@ class PacedRig(FakeSimRig):
         return None
 
 
-def test_a_run_on_a_paced_stage_plans_ahead_and_stops_for_each_real_frame():
+def test_a_run_on_a_paced_stage_plans_ahead_and_stops_for_each_real_frame(monkeypatch):
+    from tactile_studio.control import episode
+
     rig = PacedRig(seconds=0.25)
     predictor = ShiftPredictor()
     started = []  # (the thread, when a rollout began)
@@ -144,23 +146,30 @@ def test_a_run_on_a_paced_stage_plans_ahead_and_stops_for_each_real_frame():
         time.sleep(0.03)  # a slice of plans takes time: a whole plan (13 slices) outlasts the move
         return real_rollout(state, actions)
 
+    arrivals = []  # when each worker was told its frame had arrived (the guard reads frames mid-move too)
+    leave = episode._PlanningAhead.__exit__
+
+    def noted_exit(self, *exc):
+        if self._worker is not None:
+            arrivals.append(time.perf_counter())
+        return leave(self, *exc)
+
+    monkeypatch.setattr(episode._PlanningAhead, "__exit__", noted_exit)
     predictor.rollout = rollout
     mpc = TactileMPC(predictor, MPCConfig(cem=CEMConfig(samples=100)), rng=np.random.default_rng(0))
     answers = []
     record = run_episode(rig, mpc, rig.sensor.read(), config=RunConfig(steps=6), rng=np.random.default_rng(0),
                          progress=lambda step, answer, before: answers.append(answer))
     assert record.info["pipelined"] and record.steps == 6
-    reads = [t for what, t in rig.log if what == "read"]
     workers = {}
     for thread, t in started:
         if thread.name == "plan-ahead":
             workers.setdefault(thread, []).append(t)
-    assert len(workers) == 5  # one per move after the first step's
-    for times in workers.values():
-        arrived = min(t for t in reads if t > times[0])  # the real frame of the move it planned during
-        # after it, planning ahead starts at most the one slice it had already decided on
+    assert len(workers) == len(arrivals) == 5  # one per move after the first step's
+    for times, arrived in zip(workers.values(), arrivals, strict=True):
+        assert times[0] < arrived
+        # after its frame arrived, planning ahead starts at most the one slice it had already decided on
         assert len([t for t in times if t > arrived]) <= 1
-    # every later step was corrected from the real frame, and none had a whole plan ahead
     # The later steps were corrected from the real frame, none with a whole plan made ahead (a
     # step whose move was too short for one CEM iteration is planned from the real frame alone).
     corrected = [a for a in answers[1:] if a.info.get("pipelined")]
