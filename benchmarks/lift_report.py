@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tactile_studio.bench.goals import make_goal
-from tactile_studio.bench.table1 import DEFLECTION_REACHED_DEG
+from tactile_studio.bench.table1 import DEFLECTION_REACHED_DEG, lift_goal_counts
 from tactile_studio.bench.trials import lifted_and_pressed
 from tactile_studio.control.records import read_image, read_run
 from tactile_studio.rig import open_rig
@@ -39,8 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = args.bench_dir / "runs"
     controllers = sorted(d.name for d in runs.iterdir() if d.is_dir())
     episodes = sorted(d.name for d in (runs / controllers[0]).iterdir() if d.name.startswith("ep_"))
-    counts = {c: {"lift_goals": 0, "lifted": 0, "reached": 0, "all_lifted": 0, "all_reached": 0} for c in controllers}
-    took_lift = 0
+    entries: dict[str, list[dict]] = {c: [] for c in controllers}  # per controller, as bench's trials write them
     with open_rig(sim_spec(args.task, args.level), seed=args.seed) as rig:
         for name in episodes:
             i = int(name[3:])
@@ -49,24 +48,19 @@ def main(argv: list[str] | None = None) -> int:
             if not np.array_equal(recorded, goal.image):
                 raise SystemExit(f"goal {i} drawn again differs from the recorded one: another seed, level or "
                                  "physics than the benchmark's")
-            lifts = goal.repositions > 0
-            took_lift += lifts
             for c in controllers:
                 record = read_run(runs / c / name)
-                lifted = lifted_and_pressed(record.arrays["truth_centroid_mm"])
-                err = record.metrics.get("deflection_err_deg")
-                reached = err is not None and err <= DEFLECTION_REACHED_DEG
-                n = counts[c]
-                n["all_lifted"] += lifted
-                n["all_reached"] += reached
-                if lifts:
-                    n["lift_goals"] += 1
-                    n["lifted"] += lifted
-                    n["reached"] += reached
+                entries[c].append({"goal_lifts": goal.repositions > 0,
+                                   "lifted_and_pressed": lifted_and_pressed(record.arrays["truth_centroid_mm"]),
+                                   "deflection_err_deg": record.metrics.get("deflection_err_deg")})
+    took_lift = sum(e["goal_lifts"] for e in entries[controllers[0]])
     print(f"{args.bench_dir}: {len(episodes)} goals, {took_lift} took a lift")
-    for c, n in counts.items():
-        print(f"{c:11s} on the goals that took a lift: lifted and pressed again {n['lifted']}, within "
-              f"{DEFLECTION_REACHED_DEG:g} deg {n['reached']}; on all goals: {n['all_lifted']} and {n['all_reached']}")
+    for c, eps in entries.items():
+        lifts = lift_goal_counts(eps) or {"lifted_and_pressed": 0}
+        everywhere = lift_goal_counts([{**e, "goal_lifts": True} for e in eps])
+        print(f"{c:11s} on the goals that took a lift: lifted and pressed again {lifts['lifted_and_pressed']}, "
+              f"within {DEFLECTION_REACHED_DEG:g} deg {lifts.get('deflection_reached', 'n/a')}; on all goals: "
+              f"{everywhere['lifted_and_pressed']} and {everywhere.get('deflection_reached', 'n/a')}")
     return 0
 
 

@@ -85,14 +85,14 @@ def test_lift_and_press_is_read_from_the_contact_of_each_frame():
 
 
 def test_table_1_reports_the_goals_that_took_a_lift():
-    from tactile_studio.bench.table1 import _lift_goals, lift_goals_markdown
+    from tactile_studio.bench.table1 import lift_goal_counts, lift_goals_markdown
 
     eps = [{"goal_lifts": True, "lifted_and_pressed": True, "deflection_err_deg": 2.0},
            {"goal_lifts": True, "lifted_and_pressed": False, "deflection_err_deg": 9.0},
            {"goal_lifts": False, "lifted_and_pressed": True, "deflection_err_deg": 1.0}]
-    summary = _lift_goals(eps)
+    summary = lift_goal_counts(eps)
     assert summary == {"goals": 2, "lifted_and_pressed": 1, "deflection_reached": 1}
-    assert _lift_goals([{"goal_lifts": False}]) is None
+    assert lift_goal_counts([{"goal_lifts": False}]) is None
     line = lift_goals_markdown([{"task": "stick", "controllers": {"mpc": {"lift_goals": summary}}}])
     assert line.startswith("Stick, the 2 goals that took a lift:") and "pressed again in 1" in line
 
@@ -106,57 +106,46 @@ class AirPredictor(LiftPredictor):
         return up * self.background[:, None] + (1 - up) * now
 
 
-def test_off_contact_hold_scores_a_lifted_frame_as_holding_still():
-    def frame(col):
-        img = np.full((48, 64, 3), 90, np.uint8)
-        img[21:28, col - 3:col + 4] = 220
-        return img
+BLANK = np.full((48, 64, 3), 90, np.uint8)  # the no-contact background of these toy frames
 
-    background, now, goal = np.full((48, 64, 3), 90, np.uint8), frame(33), frame(36)  # near the goal
-    costs = {}
-    for mode in ("image", "hold"):
-        predictor = AirPredictor(goal, background)
-        mpc = TactileMPC(predictor, MPCConfig(off_contact=mode, zero_first_action=False),
-                         rng=np.random.default_rng(0))
-        mpc.reset(goal, background)
-        mpc.act(Observation(frame=now, step=0))  # sets the frame now (and its cost)
-        state = predictor.encode_context(*mpc.context())
-        hold = np.zeros((mpc.blocks, 3))
-        lift = hold.copy()
-        lift[0, 2], lift[1, 2] = 1.0, -1.0  # up off the object for a block, then back
-        stay_up = hold.copy()
-        stay_up[0, 2] = 1.0  # and never back: the last frame shows no contact
-        plans = torch.from_numpy(np.stack([hold, lift, stay_up]).astype(np.float32))
-        costs[mode] = mpc._costs(state, plans)[0].numpy()
+
+def blob(col):
+    img = BLANK.copy()
+    img[21:28, col - 3:col + 4] = 220
+    return img
+
+
+def plan_costs(now, goal, mode, lifts):
+    """The costs under ``off_contact=mode`` of plans that each change z by ``lifts[i]`` (a list of
+    (block, dz) pairs) from the frame ``now``, through the AirPredictor."""
+    predictor = AirPredictor(goal, BLANK)
+    mpc = TactileMPC(predictor, MPCConfig(off_contact=mode, zero_first_action=False), rng=np.random.default_rng(0))
+    mpc.reset(goal, BLANK)
+    mpc.act(Observation(frame=now, step=0))  # sets the frame now (and its cost)
+    state = predictor.encode_context(*mpc.context())
+    plans = np.zeros((len(lifts), mpc.blocks, 3), np.float32)
+    for plan, moves in zip(plans, lifts, strict=True):
+        for block, dz in moves:
+            plan[block, 2] = dz
+    return mpc._costs(state, torch.from_numpy(plans))[0].numpy()
+
+
+def test_off_contact_hold_scores_a_lifted_frame_as_holding_still():
+    now, goal = blob(33), blob(36)  # near the goal
+    hold, lift, stay_up = [], [(0, 1.0), (1, -1.0)], [(0, 1.0)]  # up off the object for a block, then back; never back
+    costs = {mode: plan_costs(now, goal, mode, [hold, lift, stay_up]) for mode in ("image", "hold")}
     assert costs["image"][1] > costs["image"][0] * 1.05  # the paper's cost: near the goal a lift costs more
     assert costs["hold"][1] == pytest.approx(costs["hold"][0], rel=1e-6)  # held: as if it had stood still
     assert costs["hold"][2] > costs["hold"][0] * 1.05  # ending off the object is scored by its image
     with pytest.raises(ConfigError, match="background"):
-        TactileMPC(AirPredictor(goal, background), MPCConfig(off_contact="hold"),
+        TactileMPC(AirPredictor(goal, BLANK), MPCConfig(off_contact="hold"),
                    rng=np.random.default_rng(0)).reset(goal, None)
 
 
 def test_far_from_the_goal_the_air_is_no_cheaper_than_holding_still_under_hold():
     """The paper's cost has an air trap: far from the goal a frame with no contact (one imprint
     missing) costs less than a wrong contact (two misplaced), so staying lifted looks best."""
-    def frame(col):
-        img = np.full((48, 64, 3), 90, np.uint8)
-        img[21:28, col - 3:col + 4] = 220
-        return img
-
-    background, now, goal = np.full((48, 64, 3), 90, np.uint8), frame(15), frame(45)  # far apart
-    costs = {}
-    for mode in ("image", "hold"):
-        predictor = AirPredictor(goal, background)
-        mpc = TactileMPC(predictor, MPCConfig(off_contact=mode, zero_first_action=False),
-                         rng=np.random.default_rng(0))
-        mpc.reset(goal, background)
-        mpc.act(Observation(frame=now, step=0))
-        state = predictor.encode_context(*mpc.context())
-        hold = np.zeros((mpc.blocks, 3))
-        stay_up = hold.copy()
-        stay_up[0, 2] = 1.0
-        plans = torch.from_numpy(np.stack([hold, stay_up]).astype(np.float32))
-        costs[mode] = mpc._costs(state, plans)[0].numpy()
+    now, goal = blob(15), blob(45)  # far apart
+    costs = {mode: plan_costs(now, goal, mode, [[], [(0, 1.0)]]) for mode in ("image", "hold")}
     assert costs["image"][1] < costs["image"][0] * 0.8  # the trap
     assert costs["hold"][1] >= costs["hold"][0] * (1 - 1e-6)  # gone

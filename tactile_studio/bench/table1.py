@@ -169,7 +169,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
             "p90_l2_mm": _percentile([e["l2_mm"] for e in eps], 90),
             "median_deflection_err_deg": median_or_none([e["deflection_err_deg"] for e in eps])
             if any(e["deflection_err_deg"] is not None for e in eps) else None,
-            "lift_goals": _lift_goals(eps),
+            "lift_goals": lift_goal_counts(eps),
             "episodes": eps,
         }
     by_controller = {name: _replan_summary(v) for name, v in replan.items()}
@@ -195,7 +195,7 @@ def summarise(cfg: BenchConfig, per: dict[str, list[dict]], replan: dict[str, li
 DEFLECTION_REACHED_DEG = 3.0  # a stick run reached its goal's deflection within this (issue 26)
 
 
-def _lift_goals(eps: list[dict]) -> dict | None:
+def lift_goal_counts(eps: list[dict]) -> dict | None:
     """On the goals that took a lift to make: how many, in how many runs the controller lifted
     and pressed again, and (the stick) how many ended within DEFLECTION_REACHED_DEG of the
     goal's deflection. None where no goal took a lift."""

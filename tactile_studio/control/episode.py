@@ -180,7 +180,7 @@ Progress = Callable[[int, ControlStep, np.ndarray], None]  # (step, answer, fram
 class _PlanningAhead:
     """``with`` block: ``plan_ahead(action, arrived)`` runs in a worker thread while the block
     moves the stage and reads the frame; leaving the block sets ``arrived`` and waits for the
-    worker (which stops at its next rollout). A worker that fails is logged and forgotten:
+    worker (which stops before its next slice of plans). A worker that fails is logged and forgotten:
     the next step then plans from the real frame alone."""
 
     def __init__(self, plan_ahead, action_mm, bounds_mm):

@@ -415,9 +415,8 @@ class TactileMPC:
                 if stop is not None and stop():
                     raise PlanningStopped
                 scored.append(self._costs(state, torch.from_numpy(part.astype(np.float32)).to(device)))
-            costs = torch.cat([c for c, _ in scored]) if len(scored) > 1 else scored[0][0]
-            frames = torch.cat([f for _, f in scored]) if len(scored) > 1 else scored[0][1]
-            costs = costs.cpu().numpy().astype(float)  # (N,)
+            costs = torch.cat([c for c, _ in scored]).cpu().numpy().astype(float)  # (N,)
+            frames = torch.cat([f for _, f in scored])
             i = int(np.argmin(costs))
             if costs[i] < best["cost"]:  # keep the frames of the best sample seen: no extra rollout
                 best.update(cost=float(costs[i]), frames=frames[i].clone(), plan=normalised[i].copy())
